@@ -1,0 +1,1 @@
+//! Accuracy evaluation of a stack result against simulator ground truth. STUB.

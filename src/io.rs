@@ -1,0 +1,1 @@
+//! Loading and writing frames and results. STUB.

@@ -1,0 +1,414 @@
+//! The streaming stacker: configure once, push the frames of a sweep as they
+//! arrive, `finish()` for the AIF image, the HEIGHT map and the rest, then go on
+//! with the next sweep on the same buffers.
+//!
+//! Selection (DESIGN.md, paper A §III.C): for every pixel, k* is the LOWEST plane
+//! whose IQM equals the maximum over the sweep, so results do not depend on the
+//! order frames arrive in. AIF(x,y) = I_{k*}(x,y). HEIGHT is paper B Eq. (1):
+//! `HEIGHT = floor(256·k*/N)`, with N planes over SWING µm, `d = SWING/N` (Eq. 2).
+//!
+//! Memory does not grow with N: the state is O(1) per pixel (best key, AIF pixel,
+//! the focus values beside the best plane, the last frame's focus value and a
+//! running focus sum), never the whole stack.
+
+pub mod cpu;
+pub mod reference;
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::focus::FocusParams;
+use crate::frame::{Frame, FrameView, PixelFormat};
+
+/// Most planes one sweep can have (the plane index map is u16).
+pub const MAX_PLANES: usize = 65535;
+
+/// Marks a neighbour focus value that was not seen beside the best plane.
+pub const UNKNOWN: u32 = u32::MAX;
+
+/// Everything that defines a sweep; fixed for the life of a [`Stacker`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StackConfig {
+    pub width: u32,
+    pub height: u32,
+    pub format: PixelFormat,
+    /// N, the number of focal planes per sweep (paper B: N = 30·FRAME).
+    pub planes: usize,
+    /// SWING, the focal range of the sweep in µm (paper B §2.1).
+    pub swing_um: f32,
+    pub focus: FocusParams,
+}
+
+impl StackConfig {
+    /// A config with the paper's IQM setting and one µm per plane.
+    pub fn new(width: u32, height: u32, format: PixelFormat, planes: usize) -> Self {
+        StackConfig {
+            width,
+            height,
+            format,
+            planes,
+            swing_um: planes as f32,
+            focus: FocusParams::default(),
+        }
+    }
+
+    pub fn with_swing(mut self, swing_um: f32) -> Self {
+        self.swing_um = swing_um;
+        self
+    }
+
+    pub fn with_focus(mut self, focus: FocusParams) -> Self {
+        self.focus = focus;
+        self
+    }
+
+    /// The plane spacing d = SWING / N of paper B Eq. (2), in µm.
+    pub fn plane_um(&self) -> f32 {
+        self.swing_um / self.planes as f32
+    }
+
+    pub fn pixels(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// Rejects every configuration the engines cannot honour exactly.
+    pub fn validate(&self) -> Result<()> {
+        if self.width == 0 || self.height == 0 {
+            return Err(Error::ZeroSize {
+                width: self.width,
+                height: self.height,
+            });
+        }
+        if self.planes == 0 {
+            return Err(Error::EmptyStack);
+        }
+        if self.planes > MAX_PLANES {
+            return Err(Error::InvalidParameter(format!(
+                "{} planes: at most {MAX_PLANES} are supported",
+                self.planes
+            )));
+        }
+        if !(self.swing_um.is_finite() && self.swing_um > 0.0) {
+            return Err(Error::InvalidParameter(format!(
+                "SWING must be a positive number of µm, got {}",
+                self.swing_um
+            )));
+        }
+        (self.width as usize)
+            .checked_mul(self.height as usize)
+            .and_then(|n| n.checked_mul(16))
+            .ok_or_else(|| Error::InvalidParameter("frame size overflows memory".into()))?;
+        self.focus.validate(self.format)
+    }
+
+    /// The parameters the shaders and their CPU twins share.
+    pub fn sweep_params(&self) -> SweepParams {
+        SweepParams {
+            width: self.width,
+            height: self.height,
+            planes: self.planes as u32,
+            format: self.format.code(),
+            dispersion_radius: self.focus.dispersion_radius,
+            area_radius: self.focus.area_radius,
+            plane_um: self.plane_um(),
+            _pad: 0,
+        }
+    }
+}
+
+/// Sweep parameters shared verbatim by the WGSL shaders (as a uniform) and by
+/// their CPU twins, so both read the same numbers.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct SweepParams {
+    pub width: u32,
+    pub height: u32,
+    pub planes: u32,
+    /// [`PixelFormat::code`].
+    pub format: u32,
+    pub dispersion_radius: u32,
+    pub area_radius: u32,
+    /// d = SWING / N in µm.
+    pub plane_um: f32,
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<SweepParams>() == 32);
+
+/// Which neighbour of the current plane the previous push was; it tells the
+/// engines whether the focus values beside the best plane can be kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Neighbour {
+    /// The previous push was plane k − 1 (an up-sweep).
+    Below = 0,
+    /// The previous push was plane k + 1 (a down-sweep).
+    Above = 1,
+    /// Anything else (first frame, shuffled order): no neighbour is kept.
+    None = 2,
+}
+
+/// What one pixel's finalisation yields (the CPU twin of `finalize.wgsl`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Finalized {
+    pub height: u8,
+    pub depth_um: f32,
+    pub confidence: f32,
+}
+
+/// HEIGHT of paper B Eq. (1): `floor(256·k*/N)`.
+#[inline]
+pub fn height_of(plane: u32, planes: u32) -> u8 {
+    ((256 * plane) / planes) as u8
+}
+
+/// Sub-plane offset of the focus peak from the values at k*−1, k*, k*+1: a
+/// 3-point Gaussian fit `δ = (ln l − ln r) / (2 (ln l − 2 ln c + ln r))`, the
+/// parabola `δ = (l − r) / (2 (l − 2c + r))` where a value is zero, 0 where the
+/// curve is flat; clamped to ±½. Written in f32 exactly as the shader is.
+#[inline]
+pub fn peak_offset(left: u32, centre: u32, right: u32) -> f32 {
+    let (l, c, r) = (left as f32, centre as f32, right as f32);
+    let (num, den) = if left > 0 && centre > 0 && right > 0 {
+        let (ll, lc, lr) = (l.ln(), c.ln(), r.ln());
+        (ll - lr, 2.0 * (ll - 2.0 * lc + lr))
+    } else {
+        (l - r, 2.0 * (l - 2.0 * c + r))
+    };
+    if den < 0.0 {
+        (num / den).clamp(-0.5, 0.5)
+    } else {
+        0.0
+    }
+}
+
+/// Finalises one pixel: HEIGHT (Eq. 1), depth in µm above plane 0 refined to
+/// sub-plane precision where both neighbours of k* were seen (never at the
+/// stack ends), and the confidence `1 − mean/max` of the pixel's focus curve:
+/// 0 for a flat curve (texture-less, noise only), towards 1 for a sharp, lone
+/// peak. The mean is over all N planes (`sum / N`), so it does not depend on
+/// the push order.
+pub fn finalize_pixel(
+    p: &SweepParams,
+    best_plane: u32,
+    best_iqm: u32,
+    left: u32,
+    right: u32,
+    sum_lo: u32,
+    sum_hi: u32,
+) -> Finalized {
+    let interior = best_plane > 0 && best_plane + 1 < p.planes;
+    let offset = if interior && left != UNKNOWN && right != UNKNOWN {
+        peak_offset(left, best_iqm, right)
+    } else {
+        0.0
+    };
+    let depth_um = (best_plane as f32 + offset) * p.plane_um;
+    let confidence = if best_iqm > 0 {
+        let sum = sum_hi as f32 * 4294967296.0 + sum_lo as f32;
+        let mean = sum / p.planes as f32;
+        (1.0 - mean / best_iqm as f32).max(0.0)
+    } else {
+        0.0
+    };
+    Finalized {
+        height: height_of(best_plane, p.planes),
+        depth_um,
+        confidence,
+    }
+}
+
+/// The result of one sweep.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StackResult {
+    pub width: u32,
+    pub height: u32,
+    pub planes: u32,
+    pub swing_um: f32,
+    /// Planes actually pushed in this sweep.
+    pub planes_pushed: u32,
+    /// The All-In-Focus image, in the input's format.
+    pub aif: Frame,
+    /// k*, the best plane of every pixel.
+    pub index: Vec<u16>,
+    /// HEIGHT of paper B Eq. (1); `z = HEIGHT·SWING/256` µm.
+    pub height_map: Vec<u8>,
+    /// The maximal IQM of every pixel (unnormalised).
+    pub peak: Vec<u32>,
+    /// Sub-plane depth in µm above plane 0.
+    pub depth_um: Vec<f32>,
+    /// Confidence in [0, 1), see [`finalize_pixel`].
+    pub confidence: Vec<f32>,
+}
+
+/// Which backend to run on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// A hardware GPU when there is one, else the CPU path.
+    Auto,
+    Cpu,
+    /// The wgpu adapter, software or not.
+    Gpu,
+}
+
+/// The backend a stacker runs on, and why.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct BackendChoice {
+    /// `cpu` or `gpu`.
+    pub backend: Backend,
+    /// The adapter's name on the GPU backend.
+    pub adapter: Option<String>,
+    pub reason: String,
+}
+
+/// One engine's side of a sweep; [`Stacker`] validates before calling.
+pub(crate) trait SweepEngine: Send {
+    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()>;
+    fn finish(&mut self, planes_pushed: u32) -> Result<StackResult>;
+}
+
+/// The streaming stacker, on either backend.
+pub struct Stacker {
+    config: StackConfig,
+    engine: Box<dyn SweepEngine>,
+    choice: BackendChoice,
+    pushed: Vec<bool>,
+    pushed_count: usize,
+    last_plane: Option<usize>,
+}
+
+impl Stacker {
+    /// A stacker on the chosen backend. `Auto` takes a hardware GPU when one
+    /// is found and the CPU otherwise (a software rasteriser such as lavapipe
+    /// is 10–25× slower than the CPU path on the same cores).
+    pub fn new(config: StackConfig, backend: Backend) -> Result<Self> {
+        config.validate()?;
+        match backend {
+            Backend::Cpu => Ok(Self::cpu_with_reason(config, "requested")),
+            Backend::Gpu => {
+                let ctx = Arc::new(crate::gpu::GpuContext::new()?);
+                Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())
+            }
+            Backend::Auto => match crate::gpu::auto_adapter() {
+                crate::gpu::AutoPick::Hardware(ctx) => {
+                    let mut s =
+                        Self::with_gpu(config, Arc::new(ctx), crate::gpu::GpuOptions::default())?;
+                    s.choice.reason = "auto: hardware GPU found".into();
+                    Ok(s)
+                }
+                crate::gpu::AutoPick::Cpu(reason) => Ok(Self::cpu_with_reason(config, &reason)),
+            },
+        }
+    }
+
+    fn cpu_with_reason(config: StackConfig, reason: &str) -> Self {
+        let engine = Box::new(cpu::CpuStacker::new(&config));
+        Self::from_engine(
+            config,
+            engine,
+            BackendChoice {
+                backend: Backend::Cpu,
+                adapter: None,
+                reason: reason.to_string(),
+            },
+        )
+    }
+
+    /// A stacker on a GPU context the caller made (or passed its own
+    /// `wgpu::Device`/`Queue` into, see [`crate::gpu::GpuContext::from_device`]).
+    pub fn with_gpu(
+        config: StackConfig,
+        ctx: Arc<crate::gpu::GpuContext>,
+        options: crate::gpu::GpuOptions,
+    ) -> Result<Self> {
+        config.validate()?;
+        let adapter = ctx.adapter_name();
+        let engine = Box::new(crate::gpu::GpuStacker::new(ctx, &config, options)?);
+        Ok(Self::from_engine(
+            config,
+            engine,
+            BackendChoice {
+                backend: Backend::Gpu,
+                adapter: Some(adapter),
+                reason: "requested".into(),
+            },
+        ))
+    }
+
+    fn from_engine(config: StackConfig, engine: Box<dyn SweepEngine>, choice: BackendChoice) -> Self {
+        Stacker {
+            engine,
+            choice,
+            pushed: vec![false; config.planes],
+            pushed_count: 0,
+            last_plane: None,
+            config,
+        }
+    }
+
+    pub fn config(&self) -> &StackConfig {
+        &self.config
+    }
+
+    /// The backend in use and why it was chosen.
+    pub fn backend(&self) -> &BackendChoice {
+        &self.choice
+    }
+
+    /// Planes pushed so far in the current sweep.
+    pub fn planes_pushed(&self) -> usize {
+        self.pushed_count
+    }
+
+    /// Feeds the frame taken at focal plane `plane` (0 ≤ plane < N), in any order.
+    pub fn push<'a>(&mut self, frame: impl Into<FrameView<'a>>, plane: usize) -> Result<()> {
+        let frame = frame.into();
+        let c = &self.config;
+        if frame.width() != c.width || frame.height() != c.height {
+            return Err(Error::SizeMismatch {
+                want_w: c.width,
+                want_h: c.height,
+                got_w: frame.width(),
+                got_h: frame.height(),
+            });
+        }
+        if frame.format() != c.format {
+            return Err(Error::FormatMismatch {
+                want: c.format,
+                got: frame.format(),
+            });
+        }
+        if plane >= c.planes {
+            return Err(Error::PlaneOutOfRange {
+                plane,
+                planes: c.planes,
+            });
+        }
+        if self.pushed[plane] {
+            return Err(Error::DuplicatePlane(plane));
+        }
+        let neighbour = match self.last_plane {
+            Some(last) if last + 1 == plane => Neighbour::Below,
+            Some(last) if last == plane + 1 => Neighbour::Above,
+            _ => Neighbour::None,
+        };
+        self.engine.push(frame, plane as u32, neighbour)?;
+        self.pushed[plane] = true;
+        self.pushed_count += 1;
+        self.last_plane = Some(plane);
+        Ok(())
+    }
+
+    /// Ends the sweep: returns its result and resets the state (keeping every
+    /// buffer) for the next one. Planes never pushed simply did not compete.
+    pub fn finish(&mut self) -> Result<StackResult> {
+        if self.pushed_count == 0 {
+            return Err(Error::EmptyStack);
+        }
+        let result = self.engine.finish(self.pushed_count as u32)?;
+        self.pushed.iter_mut().for_each(|p| *p = false);
+        self.pushed_count = 0;
+        self.last_plane = None;
+        Ok(result)
+    }
+}
