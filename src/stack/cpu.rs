@@ -29,6 +29,9 @@ trait Lane: Copy + Default + Send + Sync + PartialEq + 'static {
     fn key_inv(k: Self::Key) -> u16;
     fn sum_of(self) -> Self::Sum;
     fn sum_u64(s: Self::Sum) -> u64;
+    fn and(self, o: Self) -> Self;
+    fn or(self, o: Self) -> Self;
+    fn not(self) -> Self;
 }
 
 impl Lane for u16 {
@@ -70,6 +73,18 @@ impl Lane for u16 {
     #[inline(always)]
     fn sum_u64(s: u32) -> u64 {
         s as u64
+    }
+    #[inline(always)]
+    fn and(self, o: Self) -> Self {
+        self & o
+    }
+    #[inline(always)]
+    fn or(self, o: Self) -> Self {
+        self | o
+    }
+    #[inline(always)]
+    fn not(self) -> Self {
+        !self
     }
 }
 
@@ -113,6 +128,18 @@ impl Lane for u32 {
     fn sum_u64(s: u64) -> u64 {
         s
     }
+    #[inline(always)]
+    fn and(self, o: Self) -> Self {
+        self & o
+    }
+    #[inline(always)]
+    fn or(self, o: Self) -> Self {
+        self | o
+    }
+    #[inline(always)]
+    fn not(self) -> Self {
+        !self
+    }
 }
 
 /// A focus sample: u8 (grey or luma) or u16.
@@ -135,7 +162,7 @@ impl Sample for u16 {
 }
 
 /// A row band's share of the sweep state plus its scratch rows.
-struct Band<L: Lane, S: Sample, P: Copy> {
+struct Band<L: Lane, S: Sample, P: Pix> {
     /// Image rows [y0, y1) owned by the band.
     y0: usize,
     y1: usize,
@@ -154,6 +181,7 @@ struct Band<L: Lane, S: Sample, P: Copy> {
     iqm: Vec<L>,
     /// Source pixels of the current row for the AIF (packed RGB for Rgb8).
     src: Vec<P>,
+    masks: RowMasks<L>,
 }
 
 /// The geometry every band shares.
@@ -165,7 +193,7 @@ struct Geometry {
     a: usize,
 }
 
-impl<L: Lane, S: Sample, P: Copy + Default + Send + Sync> Band<L, S, P> {
+impl<L: Lane, S: Sample, P: Pix> Band<L, S, P> {
     fn new(g: Geometry, y0: usize, y1: usize) -> Self {
         let n = (y1 - y0) * g.w;
         let ext = (y1 - y0 + 2 * (g.r + g.a)).min(g.h);
@@ -183,6 +211,11 @@ impl<L: Lane, S: Sample, P: Copy + Default + Send + Sync> Band<L, S, P> {
             vsum: vec![L::default(); g.w + 2 * g.a],
             iqm: vec![L::default(); g.w],
             src: vec![P::default(); g.w],
+            masks: RowMasks {
+                better: vec![L::default(); g.w],
+                prev_best: vec![L::default(); g.w],
+                better32: vec![0; g.w],
+            },
         }
     }
 
@@ -286,6 +319,7 @@ impl<L: Lane, S: Sample, P: Copy + Default + Send + Sync> Band<L, S, P> {
                 &mut self.right[o.clone()],
                 &mut self.prev[o.clone()],
                 &mut self.sum[o],
+                &mut self.masks,
                 inv,
                 nb,
             );
@@ -293,11 +327,53 @@ impl<L: Lane, S: Sample, P: Copy + Default + Send + Sync> Band<L, S, P> {
     }
 }
 
+/// A pixel of the AIF store: u8, u16, or packed RGB in a u32.
+trait Pix: Copy + Default + Send + Sync + 'static {
+    /// `if mask != 0 { new } else { old }`, written as bit operations so that
+    /// the loop vectorises; `mask` is all ones or all zeros.
+    fn blend(mask: u32, new: Self, old: Self) -> Self;
+}
+
+impl Pix for u8 {
+    #[inline(always)]
+    fn blend(mask: u32, new: Self, old: Self) -> Self {
+        let m = mask as u8;
+        (new & m) | (old & !m)
+    }
+}
+
+impl Pix for u16 {
+    #[inline(always)]
+    fn blend(mask: u32, new: Self, old: Self) -> Self {
+        let m = mask as u16;
+        (new & m) | (old & !m)
+    }
+}
+
+impl Pix for u32 {
+    #[inline(always)]
+    fn blend(mask: u32, new: Self, old: Self) -> Self {
+        (new & mask) | (old & !mask)
+    }
+}
+
+/// Per-row masks of the selection (scratch, one row).
+#[derive(Default)]
+struct RowMasks<L> {
+    /// All ones where the pixel's best plane changed to this frame.
+    better: Vec<L>,
+    /// All ones where the best plane (before this frame) was the previous frame's.
+    prev_best: Vec<L>,
+    /// `better` widened or narrowed to 32 bits, for the AIF blend.
+    better32: Vec<u32>,
+}
+
 /// The running max-focus selection over one row, branch-free; also keeps the
-/// focus values beside the best plane for the sub-plane refinement.
+/// focus values beside the best plane for the sub-plane refinement. Split into
+/// loops of one lane width each, which is what lets them vectorise.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn select_row<L: Lane, P: Copy>(
+fn select_row<L: Lane, P: Pix>(
     iqm: &[L],
     src: &[P],
     key: &mut [L::Key],
@@ -306,92 +382,84 @@ fn select_row<L: Lane, P: Copy>(
     right: &mut [L],
     prev: &mut [L],
     sum: &mut [L::Sum],
+    masks: &mut RowMasks<L>,
     inv: u16,
     nb: Neighbour,
 ) {
-    let n = iqm.len();
-    let (src, key, aif, left, right, prev, sum) = (
-        &src[..n],
-        &mut key[..n],
-        &mut aif[..n],
-        &mut left[..n],
-        &mut right[..n],
-        &mut prev[..n],
-        &mut sum[..n],
-    );
-    match nb {
-        Neighbour::Below => {
-            // Up-sweep: the previous frame is plane k − 1.
-            let was_best = inv.wrapping_add(1);
-            for x in 0..n {
-                let v = iqm[x];
-                let old = key[x];
-                let new = v.key(inv);
-                let better = new > old;
-                let prev_best = L::key_inv(old) == was_best;
-                key[x] = if better { new } else { old };
-                aif[x] = if better { src[x] } else { aif[x] };
-                left[x] = if better { prev[x] } else { left[x] };
-                right[x] = if better {
-                    L::UNKNOWN
-                } else if prev_best {
-                    v
-                } else {
-                    right[x]
-                };
-                prev[x] = v;
-                sum[x] = sum[x] + v.sum_of();
-            }
-        }
-        Neighbour::Above => {
-            // Down-sweep: the previous frame is plane k + 1.
-            let was_best = inv.wrapping_sub(1);
-            for x in 0..n {
-                let v = iqm[x];
-                let old = key[x];
-                let new = v.key(inv);
-                let better = new > old;
-                let prev_best = L::key_inv(old) == was_best;
-                key[x] = if better { new } else { old };
-                aif[x] = if better { src[x] } else { aif[x] };
-                right[x] = if better { prev[x] } else { right[x] };
-                left[x] = if better {
-                    L::UNKNOWN
-                } else if prev_best {
-                    v
-                } else {
-                    left[x]
-                };
-                prev[x] = v;
-                sum[x] = sum[x] + v.sum_of();
-            }
-        }
-        Neighbour::None => {
-            for x in 0..n {
-                let v = iqm[x];
-                let old = key[x];
-                let new = v.key(inv);
-                let better = new > old;
-                key[x] = if better { new } else { old };
-                aif[x] = if better { src[x] } else { aif[x] };
-                left[x] = if better { L::UNKNOWN } else { left[x] };
-                right[x] = if better { L::UNKNOWN } else { right[x] };
-                prev[x] = v;
-                sum[x] = sum[x] + v.sum_of();
-            }
-        }
+    let ones = L::UNKNOWN;
+    let zero = L::default();
+    // The best plane before this frame was the previous frame's (k ∓ 1).
+    let was_best = match nb {
+        Neighbour::Below => inv.wrapping_add(1),
+        Neighbour::Above => inv.wrapping_sub(1),
+        Neighbour::None => 0,
+    };
+    for (((k, &v), b), pb) in key
+        .iter_mut()
+        .zip(iqm)
+        .zip(masks.better.iter_mut())
+        .zip(masks.prev_best.iter_mut())
+    {
+        let old = *k;
+        let new = v.key(inv);
+        *b = if new > old { ones } else { zero };
+        *pb = if L::key_inv(old) == was_best { ones } else { zero };
+        *k = new.max(old);
     }
+    for (b32, &b) in masks.better32.iter_mut().zip(&masks.better) {
+        *b32 = 0u32.wrapping_sub(b.to_u32() & 1);
+    }
+    for ((a, &s), &m) in aif.iter_mut().zip(src).zip(&masks.better32) {
+        *a = P::blend(m, s, *a);
+    }
+    for (sm, &v) in sum.iter_mut().zip(iqm) {
+        *sm = *sm + v.sum_of();
+    }
+    // Which neighbour the previous frame (in `prev`) is, and which one this
+    // frame (`v`) becomes when the best plane stays the previous frame's.
+    let (towards_prev, towards_this) = match nb {
+        Neighbour::Below => (&mut *left, &mut *right),
+        Neighbour::Above => (&mut *right, &mut *left),
+        Neighbour::None => {
+            for ((l, r), &b) in left.iter_mut().zip(right.iter_mut()).zip(&masks.better) {
+                *l = L::or(L::and(b, ones), L::and(L::not(b), *l));
+                *r = L::or(L::and(b, ones), L::and(L::not(b), *r));
+            }
+            prev.copy_from_slice(iqm);
+            return;
+        }
+    };
+    for (((tp, &p), &b), tt) in towards_prev
+        .iter_mut()
+        .zip(prev.iter())
+        .zip(&masks.better)
+        .zip(towards_this.iter_mut())
+    {
+        *tp = L::or(L::and(b, p), L::and(L::not(b), *tp));
+        // New best: the other side is not seen yet.
+        *tt = L::or(L::and(b, ones), L::and(L::not(b), *tt));
+    }
+    for (((tt, &v), &b), &pb) in towards_this
+        .iter_mut()
+        .zip(iqm)
+        .zip(&masks.better)
+        .zip(&masks.prev_best)
+    {
+        let take = L::and(L::not(b), pb);
+        *tt = L::or(L::and(take, v), L::and(L::not(take), *tt));
+    }
+    prev.copy_from_slice(iqm);
 }
 
 /// All bands of one lane/sample/pixel combination.
-struct Engine<L: Lane, S: Sample, P: Copy> {
+struct Engine<L: Lane, S: Sample, P: Pix> {
     g: Geometry,
     bands: Vec<Band<L, S, P>>,
     /// Luma rows of the current frame (Rgb8 only).
     luma: Vec<u8>,
 }
 
-impl<L: Lane, S: Sample, P: Copy + Default + Send + Sync> Engine<L, S, P> {
+impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
     fn new(c: &StackConfig) -> Self {
         let g = Geometry {
             w: c.width as usize,

@@ -1,0 +1,231 @@
+//! The CPU path against the equation: hand-computed fixtures, the naive
+//! reference of paper A Eq. (1), and push-order independence.
+
+use allfocus::focus::{dispersion_reference, iqm_map_reference, iqm_reference};
+use allfocus::stack::reference::stack_reference;
+use allfocus::{Backend, Error, FocusParams, Frame, FrameView, PixelFormat, StackConfig, Stacker};
+use proptest::prelude::*;
+
+fn gray(w: u32, h: u32, v: &[u8]) -> Frame {
+    Frame::gray8(w, h, v.to_vec()).unwrap()
+}
+
+#[test]
+fn dispersion_by_hand() {
+    // 3×3 image, centre 9, others 1: D(centre) = 8·|9−1| = 64.
+    let f = gray(3, 3, &[1, 1, 1, 1, 9, 1, 1, 1, 1]);
+    assert_eq!(dispersion_reference(&f.view(), 1, 1, 1), 64);
+    // Corner (0,0): clamped neighbourhood is rows {0,0,1} × cols {0,0,1}:
+    // values 1,1,1 / 1,1,1 / 1,1,9 → only the (1,1) neighbour differs: 8.
+    assert_eq!(dispersion_reference(&f.view(), 1, 0, 0), 8);
+    // Edge (1,0): rows {0,0,1}, cols {0,1,2}: the centre-pixel neighbour (1,1) appears once: 8.
+    assert_eq!(dispersion_reference(&f.view(), 1, 1, 0), 8);
+}
+
+#[test]
+fn iqm_by_hand() {
+    // 1×1 frame: every read clamps to the pixel itself, so D = 0 and IQM = 0.
+    let f = gray(1, 1, &[200]);
+    assert_eq!(iqm_reference(&f.view(), &FocusParams::default(), 0, 0), 0);
+    // 2×1 frame [0, 10], r = 1, a = 0: D(0) = |0−0|·3 + |0−10|·3 (rows clamp to the same row) = 30.
+    let f = gray(2, 1, &[0, 10]);
+    let p = FocusParams {
+        dispersion_radius: 1,
+        area_radius: 0,
+    };
+    assert_eq!(iqm_reference(&f.view(), &p, 0, 0), 30);
+    assert_eq!(iqm_reference(&f.view(), &p, 1, 0), 30);
+    // a = 1 sums D over the clamped 3×3 area: 9 reads of D = 30 each.
+    let p = FocusParams {
+        dispersion_radius: 1,
+        area_radius: 1,
+    };
+    assert_eq!(iqm_reference(&f.view(), &p, 0, 0), 270);
+}
+
+#[test]
+fn ties_pick_the_lowest_plane() {
+    // Three identical textured planes: every pixel ties, k* = 0 everywhere.
+    let tex: Vec<u8> = (0..64).map(|i| (i * 37 % 251) as u8).collect();
+    let cfg = StackConfig::new(8, 8, PixelFormat::Gray8, 3);
+    for order in [[0, 1, 2], [2, 1, 0], [1, 2, 0]] {
+        let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+        for k in order {
+            s.push(&gray(8, 8, &tex), k).unwrap();
+        }
+        let r = s.finish().unwrap();
+        assert!(r.index.iter().all(|&k| k == 0), "order {order:?}");
+    }
+}
+
+#[test]
+fn sharpest_plane_wins_and_height_follows_eq1() {
+    // Plane 2 of 4 carries a checkerboard, the others are flat.
+    let cfg = StackConfig::new(6, 5, PixelFormat::Gray8, 4).with_swing(8.0);
+    let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+    for k in 0..4 {
+        let v: Vec<u8> = (0..30)
+            .map(|i| if k == 2 && (i % 6 + i / 6) % 2 == 0 { 200 } else { 50 })
+            .collect();
+        s.push(&gray(6, 5, &v), k).unwrap();
+    }
+    let r = s.finish().unwrap();
+    assert!(r.index.iter().all(|&k| k == 2));
+    // HEIGHT = floor(256·2/4) = 128.
+    assert!(r.height_map.iter().all(|&h| h == 128));
+    // Neighbours are zero: the parabola gives δ = 0, depth = 2·d = 4 µm.
+    assert!(r.depth_um.iter().all(|&d| (d - 4.0).abs() < 1e-6));
+    // Only one plane has focus: mean = max/4, confidence = 0.75.
+    assert!(r.confidence.iter().all(|&c| (c - 0.75).abs() < 1e-6));
+}
+
+fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
+    (
+        1u32..40,
+        1u32..30,
+        1usize..12,
+        prop_oneof![Just(PixelFormat::Gray8), Just(PixelFormat::Gray16), Just(PixelFormat::Rgb8)],
+        1u32..4,
+        0u32..4,
+        0u8..3,
+        any::<u64>(),
+    )
+        .prop_map(|(w, h, n, format, r, a, levels, seed)| {
+            let mut state = seed | 1;
+            let mut next = move || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                state
+            };
+            // `levels` 0 gives flat frames full of ties, 1 a few grey levels, 2 full range.
+            let sample = |x: u64| -> u16 {
+                match levels {
+                    0 => 77,
+                    1 => ((x % 3) * 100) as u16,
+                    _ => x as u16,
+                }
+            };
+            let cfg = StackConfig::new(w, h, format, n)
+                .with_swing(n as f32 * 1.5)
+                .with_focus(FocusParams {
+                    dispersion_radius: r,
+                    area_radius: a,
+                });
+            let px = (w * h) as usize;
+            let frames = (0..n)
+                .map(|_| match format {
+                    PixelFormat::Gray8 => Frame::gray8(w, h, (0..px).map(|_| sample(next()) as u8).collect()),
+                    PixelFormat::Gray16 => {
+                        Frame::gray16(w, h, (0..px).map(|_| sample(next()).wrapping_mul(257)).collect())
+                    }
+                    PixelFormat::Rgb8 => Frame::rgb8(w, h, (0..3 * px).map(|_| sample(next()) as u8).collect()),
+                }
+                .unwrap())
+                .collect();
+            (cfg, frames)
+        })
+        .prop_filter("IQM must fit u32", |(c, _)| c.validate().is_ok())
+}
+
+fn run(cfg: StackConfig, frames: &[Frame], order: &[usize]) -> allfocus::StackResult {
+    let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+    for &k in order {
+        s.push(&frames[k], k).unwrap();
+    }
+    s.finish().unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(160))]
+
+    #[test]
+    fn fast_cpu_equals_reference((cfg, frames) in frames_strategy(), shuffle_seed in any::<u64>()) {
+        let views: Vec<FrameView> = frames.iter().map(|f| f.view()).collect();
+        let want = stack_reference(&cfg, &views).unwrap();
+        let n = frames.len();
+        let up: Vec<usize> = (0..n).collect();
+        let down: Vec<usize> = (0..n).rev().collect();
+        let mut shuffled = up.clone();
+        let mut st = shuffle_seed;
+        for i in (1..n).rev() {
+            st = st.wrapping_mul(6364136223846793005).wrapping_add(1);
+            shuffled.swap(i, (st >> 33) as usize % (i + 1));
+        }
+        for (name, order) in [("up", &up), ("down", &down), ("shuffled", &shuffled)] {
+            let got = run(cfg, &frames, order);
+            prop_assert_eq!(&got.index, &want.index, "index, {} order", name);
+            prop_assert_eq!(&got.aif, &want.aif, "aif, {} order", name);
+            prop_assert_eq!(&got.height_map, &want.height_map, "height, {} order", name);
+            prop_assert_eq!(&got.peak, &want.peak, "peak, {} order", name);
+            prop_assert_eq!(&got.confidence, &want.confidence, "confidence, {} order", name);
+            if name != "shuffled" {
+                // Sequential sweeps see both neighbours of k*: the refinement matches exactly.
+                prop_assert_eq!(&got.depth_um, &want.depth_um, "depth, {} order", name);
+            } else {
+                // Shuffled: refined where the neighbours happened to arrive next to k*,
+                // else k*·d; never off by more than half a plane.
+                let d = cfg.plane_um();
+                for (g, k) in got.depth_um.iter().zip(&want.index) {
+                    prop_assert!((g - *k as f32 * d).abs() <= 0.5 * d + 1e-4);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn iqm_of_single_plane_is_peak((cfg, frames) in frames_strategy()) {
+        // With one plane, the peak map is the IQM map itself.
+        let cfg = StackConfig { planes: 1, ..cfg };
+        let got = run(cfg, &frames[..1], &[0]);
+        prop_assert_eq!(got.peak, iqm_map_reference(&frames[0].view(), &cfg.focus));
+    }
+}
+
+#[test]
+fn consecutive_sweeps_reuse_state_cleanly() {
+    let cfg = StackConfig::new(33, 17, PixelFormat::Gray8, 5);
+    let mk = |seed: u32| -> Vec<Frame> {
+        (0..5)
+            .map(|k| gray(33, 17, &(0..33 * 17).map(|i| ((i * (k + 3) * seed + 7) % 253) as u8).collect::<Vec<_>>()))
+            .collect()
+    };
+    let (a, b) = (mk(1), mk(2));
+    let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+    for (k, f) in a.iter().enumerate() {
+        s.push(f, k).unwrap();
+    }
+    let ra = s.finish().unwrap();
+    for (k, f) in b.iter().enumerate().rev() {
+        s.push(f, k).unwrap();
+    }
+    let rb = s.finish().unwrap();
+    assert_eq!(ra, run(cfg, &a, &[0, 1, 2, 3, 4]));
+    assert_eq!(rb, run(cfg, &b, &[4, 3, 2, 1, 0]));
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let cfg = StackConfig::new(4, 4, PixelFormat::Gray8, 2);
+    let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+    assert!(matches!(s.finish(), Err(Error::EmptyStack)));
+    assert!(matches!(s.push(&gray(3, 4, &[0; 12]), 0), Err(Error::SizeMismatch { .. })));
+    let rgb = Frame::rgb8(4, 4, vec![0; 48]).unwrap();
+    assert!(matches!(s.push(&rgb, 0), Err(Error::FormatMismatch { .. })));
+    assert!(matches!(s.push(&gray(4, 4, &[0; 16]), 2), Err(Error::PlaneOutOfRange { .. })));
+    s.push(&gray(4, 4, &[0; 16]), 1).unwrap();
+    assert!(matches!(s.push(&gray(4, 4, &[0; 16]), 1), Err(Error::DuplicatePlane(1))));
+    assert!(matches!(Frame::gray8(0, 4, vec![]), Err(Error::ZeroSize { .. })));
+    assert!(matches!(Frame::gray8(2, 2, vec![0; 3]), Err(Error::BufferLength { .. })));
+    let bad = |c: StackConfig| Stacker::new(c, Backend::Cpu).err();
+    assert!(matches!(bad(StackConfig { planes: 0, ..cfg }), Some(Error::EmptyStack)));
+    assert!(matches!(bad(cfg.with_swing(0.0)), Some(Error::InvalidParameter(_))));
+    assert!(matches!(bad(cfg.with_swing(f32::NAN)), Some(Error::InvalidParameter(_))));
+    let focus = |r, a| cfg.with_focus(FocusParams { dispersion_radius: r, area_radius: a });
+    assert!(matches!(bad(focus(0, 2)), Some(Error::InvalidParameter(_))));
+    assert!(matches!(bad(focus(1, 99)), Some(Error::InvalidParameter(_))));
+    // 16-bit with the largest radii overflows 32-bit IQM: refused, not wrapped.
+    let wide = StackConfig::new(4, 4, PixelFormat::Gray16, 2)
+        .with_focus(FocusParams { dispersion_radius: 8, area_radius: 16 });
+    assert!(matches!(bad(wide), Some(Error::InvalidParameter(_))));
+}
