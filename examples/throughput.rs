@@ -29,6 +29,7 @@ fn main() -> Result<(), allfocus::Error> {
         .collect();
     let config = StackConfig::new(size, size, format, planes);
     let mut s = Stacker::new(config, Backend::Cpu)?;
+    let mut out = { for (k, f) in frames.iter().enumerate() { s.push(f, k)?; } s.finish()? };
     let mut times = Vec::new();
     let mut fin = Vec::new();
     for _ in 0..40 {
@@ -37,13 +38,14 @@ fn main() -> Result<(), allfocus::Error> {
             s.push(f, k)?;
         }
         let t2 = Instant::now();
-        s.finish()?;
+        s.finish_into(&mut out)?;
         fin.push(t2.elapsed().as_secs_f64());
         times.push(t.elapsed().as_secs_f64());
     }
     fin.sort_by(|a, b| a.partial_cmp(b).unwrap());
     println!("finish median {:.3} ms", fin[fin.len() / 2] * 1e3);
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    println!("min sweep {:.3} ms", times[0] * 1e3);
     let med = times[times.len() / 2];
     let ns = med * 1e9 / (n as f64 * planes as f64);
     println!("{size}x{size}x{planes} {format:?}: median sweep {:.3} ms, {:.0} frames/s, {:.3} ns/px", med * 1e3, planes as f64 / med, ns);

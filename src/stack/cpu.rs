@@ -1,10 +1,17 @@
 //! The CPU backend: the same integer algorithm as the shaders, written to be
-//! fast. A frame is processed in row bands in parallel (rayon); within a band,
-//! D (paper A Eq. 1, inner sums) is computed row by row in passes that
-//! autovectorise, the (2a+1)² area sum is separable (a running vertical sum,
-//! then a direct horizontal sum), and the running max-focus selection is
-//! branch-free over a packed key `IQM << 16 | (0xFFFF − k)`, so that "greater,
-//! lowest plane wins ties" is a single unsigned comparison.
+//! fast.
+//!
+//! - Frames are copied into a small batch (edge-padded rows, luma for RGB) and
+//!   processed [`BATCH`] at a time, so each row of the sweep state is loaded
+//!   once per batch and updated in L1 for every frame of it. Memory is bounded
+//!   by the batch, never by N.
+//! - A batch is processed in row bands in parallel (rayon). Within a band, D
+//!   (paper A Eq. 1, inner sums) is computed row by row in register blocks that
+//!   autovectorise, the (2a+1)² area sum is separable (a running vertical sum
+//!   over a ring of D rows, then a direct horizontal sum).
+//! - The running max-focus selection is branch-free over a packed key
+//!   `IQM << 16 | (0xFFFF − k)`, so "greater, lowest plane wins ties" is one
+//!   unsigned comparison, split into loops of one lane width each.
 //!
 //! Lanes are u16 whenever the largest possible IQM fits (8-bit input with the
 //! paper's radii), u32 otherwise; the state is O(1) per pixel.
@@ -13,7 +20,10 @@ use rayon::prelude::*;
 
 use super::{finalize_pixel, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN};
 use crate::error::Result;
-use crate::frame::{luma, Frame, FrameView, PixelSlice, Pixels, PixelFormat};
+use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
+
+/// Frames processed together; bounds the engine's frame memory.
+pub const BATCH: usize = 8;
 
 /// An accumulator lane: u16 or u32, with its packed key and its sum type.
 trait Lane: Copy + Default + Send + Sync + PartialEq + 'static {
@@ -145,12 +155,17 @@ impl Lane for u32 {
 /// A focus sample: u8 (grey or luma) or u16.
 trait Sample: Copy + Default + Send + Sync + 'static {
     fn absdiff<L: Lane>(self, o: Self) -> L;
+    fn to_u32(self) -> u32;
 }
 
 impl Sample for u8 {
     #[inline(always)]
     fn absdiff<L: Lane>(self, o: Self) -> L {
         L::from_u32(self.abs_diff(o) as u32)
+    }
+    #[inline(always)]
+    fn to_u32(self) -> u32 {
+        self as u32
     }
 }
 
@@ -159,30 +174,27 @@ impl Sample for u16 {
     fn absdiff<L: Lane>(self, o: Self) -> L {
         L::from_u32(self.abs_diff(o) as u32)
     }
+    #[inline(always)]
+    fn to_u32(self) -> u32 {
+        self as u32
+    }
 }
 
-/// A row band's share of the sweep state plus its scratch rows.
-struct Band<L: Lane, S: Sample, P: Pix> {
-    /// Image rows [y0, y1) owned by the band.
-    y0: usize,
-    y1: usize,
-    key: Vec<L::Key>,
-    aif: Vec<P>,
-    left: Vec<L>,
-    right: Vec<L>,
-    prev: Vec<L>,
-    sum: Vec<L::Sum>,
-    /// Edge-padded sample rows [py0, py1) of the image, `w + 2r` wide.
-    pad: Vec<S>,
-    /// D rows [dy0, dy1) of the image, `w` wide.
-    disp: Vec<L>,
-    /// Vertical area sums, edge-padded to `w + 2a`.
-    vsum: Vec<L>,
-    iqm: Vec<L>,
-    /// Source pixels of the current row for the AIF (packed RGB for Rgb8).
-    src: Vec<P>,
-    masks: RowMasks<L>,
+
+/// One frame of the batch: its plane, how it neighbours the previous push,
+/// its focus samples as edge-padded rows (`pw` wide) and, for RGB, its packed
+/// pixels (`wp` wide).
+struct Slot<S> {
+    plane: u32,
+    nb: Neighbour,
+    samples: Vec<S>,
+    rgb: Vec<u32>,
 }
+
+/// Width of the register blocks every row loop works in. Rows are padded to
+/// a multiple of it, so no loop has a scalar tail; padded columns hold values
+/// that are computed but never output.
+const BLOCK: usize = 32;
 
 /// The geometry every band shares.
 #[derive(Clone, Copy)]
@@ -191,12 +203,72 @@ struct Geometry {
     h: usize,
     r: usize,
     a: usize,
+    /// `w` rounded up to a multiple of [`BLOCK`].
+    wp: usize,
 }
 
-impl<L: Lane, S: Sample, P: Pix> Band<L, S, P> {
+impl Geometry {
+    /// Width of a padded sample row: r columns left, `wp − w + r` right.
+    fn pw(&self) -> usize {
+        self.wp + 2 * self.r
+    }
+    fn clamp_row(&self, y: isize) -> usize {
+        y.clamp(0, self.h as isize - 1) as usize
+    }
+}
+
+fn block<T, const B: usize>(s: &[T], at: usize) -> &[T; B] {
+    s[at..at + B].try_into().expect("rows are padded to whole blocks")
+}
+
+fn block_mut<T, const B: usize>(s: &mut [T], at: usize) -> &mut [T; B] {
+    (&mut s[at..at + B]).try_into().expect("rows are padded to whole blocks")
+}
+
+/// D of paper A Eq. (1) for one block of a row: `Σ |I(x,y) − I(x+p, y+q)|` over
+/// the (2r+1)² neighbourhood, for x in x0..x0+BLOCK. `rows[q]` are the padded
+/// sample rows y−r…y+r (clamped).
+#[inline(always)]
+fn disp_block<S: Sample, L: Lane>(rows: &[&[S]], r: usize, x0: usize) -> [L; BLOCK] {
+    let c: &[S; BLOCK] = block(rows[r], x0 + r);
+    let mut acc = [L::default(); BLOCK];
+    for (q, row) in rows.iter().enumerate() {
+        for p in 0..=2 * r {
+            if q == r && p == r {
+                continue;
+            }
+            let n: &[S; BLOCK] = block(row, x0 + p);
+            for i in 0..BLOCK {
+                acc[i] = acc[i].wadd(c[i].absdiff::<L>(n[i]));
+            }
+        }
+    }
+    acc
+}
+
+/// A row band's share of the sweep state, and its scratch rows.
+struct Band<L: Lane, P: Pix> {
+    /// Image rows [y0, y1) owned by the band; state rows are `wp` wide.
+    y0: usize,
+    y1: usize,
+    key: Vec<L::Key>,
+    aif: Vec<P>,
+    left: Vec<L>,
+    right: Vec<L>,
+    prev: Vec<L>,
+    sum: Vec<L::Sum>,
+    /// Per batch slot: a ring of the 2a+1 D rows around the current row.
+    ring: Vec<Vec<L>>,
+    /// Per batch slot: the running vertical area sum of the current row,
+    /// stored from offset a, with a columns of edge padding on either side.
+    vsum: Vec<Vec<L>>,
+    /// The IQM of the current row.
+    iqm: Vec<L>,
+}
+
+impl<L: Lane, P: Pix> Band<L, P> {
     fn new(g: Geometry, y0: usize, y1: usize) -> Self {
-        let n = (y1 - y0) * g.w;
-        let ext = (y1 - y0 + 2 * (g.r + g.a)).min(g.h);
+        let n = (y1 - y0) * g.wp;
         Band {
             y0,
             y1,
@@ -206,16 +278,9 @@ impl<L: Lane, S: Sample, P: Pix> Band<L, S, P> {
             right: vec![L::UNKNOWN; n],
             prev: vec![L::default(); n],
             sum: vec![L::Sum::default(); n],
-            pad: vec![S::default(); ext * (g.w + 2 * g.r)],
-            disp: vec![L::default(); ext * g.w],
-            vsum: vec![L::default(); g.w + 2 * g.a],
-            iqm: vec![L::default(); g.w],
-            src: vec![P::default(); g.w],
-            masks: RowMasks {
-                better: vec![L::default(); g.w],
-                prev_best: vec![L::default(); g.w],
-                better32: vec![0; g.w],
-            },
+            ring: (0..BATCH).map(|_| vec![L::default(); (2 * g.a + 1) * g.wp]).collect(),
+            vsum: (0..BATCH).map(|_| vec![L::default(); g.wp + 2 * g.a]).collect(),
+            iqm: vec![L::default(); g.wp],
         }
     }
 
@@ -224,106 +289,311 @@ impl<L: Lane, S: Sample, P: Pix> Band<L, S, P> {
         self.sum.iter_mut().for_each(|s| *s = L::Sum::default());
     }
 
-    /// Processes the band's rows of one frame. `row(y)` gives image row y's focus
-    /// samples, `src_row(y, out)` its AIF pixels.
+    /// [`Band::process`] compiled for the vector extension the CPU has.
+    fn process_dispatch<S: Sample>(&mut self, simd: Simd, g: Geometry, slots: &[Slot<S>]) {
+        match simd {
+            Simd::Baseline => self.process(g, slots),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx2` is only detected on CPUs that report AVX2.
+            Simd::Avx2 => unsafe { self.process_avx2(g, slots) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx512` is only detected on CPUs that report AVX-512 F and BW.
+            Simd::Avx512 => unsafe { self.process_avx512(g, slots) },
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx2")]
+    unsafe fn process_avx512<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
+        self.process(g, slots)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn process_avx2<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
+        self.process(g, slots)
+    }
+
+    /// Runs the band's rows of every frame in `slots` through the selection.
     #[inline(always)]
-    fn push<'a, R, F>(&mut self, g: Geometry, row: &R, src_row: &F, plane: u32, nb: Neighbour)
-    where
-        R: Fn(usize) -> &'a [S] + ?Sized,
-        F: Fn(usize, &mut [P]) + ?Sized,
-    {
-        let Geometry { w, h, r, a } = g;
-        let clampy = |y: isize| y.clamp(0, h as isize - 1) as usize;
-        // D is needed on rows [dy0, dy1), samples on rows [py0, py1).
-        let dy0 = clampy(self.y0 as isize - a as isize);
-        let dy1 = clampy(self.y1 as isize - 1 + a as isize) + 1;
-        let py0 = clampy(dy0 as isize - r as isize);
-        let py1 = clampy(dy1 as isize - 1 + r as isize) + 1;
-        let pw = w + 2 * r;
-        // 1. Edge-padded copies of the sample rows.
-        for y in py0..py1 {
-            let s = row(y);
-            let dst = &mut self.pad[(y - py0) * pw..(y - py0 + 1) * pw];
-            dst[r..r + w].copy_from_slice(s);
-            for i in 0..r {
-                dst[i] = s[0];
-                dst[r + w + i] = s[w - 1];
-            }
-        }
-        // 2. D rows: one pass per neighbour offset (p, q), each a streaming,
-        //    vectorisable loop over the row.
-        for y in dy0..dy1 {
-            let d = &mut self.disp[(y - dy0) * w..(y - dy0 + 1) * w];
-            d.iter_mut().for_each(|v| *v = L::default());
-            let crow = &self.pad[(y - py0) * pw + r..(y - py0) * pw + r + w];
-            for q in -(r as isize)..=(r as isize) {
-                let yy = clampy(y as isize + q);
-                let nrow = &self.pad[(yy - py0) * pw..(yy - py0 + 1) * pw];
-                for p in 0..=2 * r {
-                    if q == 0 && p == r {
-                        continue;
-                    }
-                    let n = &nrow[p..p + w];
-                    for ((dv, &c), &nv) in d.iter_mut().zip(crow).zip(n) {
-                        *dv = dv.wadd(c.absdiff::<L>(nv));
-                    }
-                }
-            }
-        }
-        // 3. Area sums and the selection, row by row.
-        let inv = (0xFFFF - plane) as u16;
-        let vw = w + 2 * a;
-        let drow = |y: isize| {
-            let yy = clampy(y);
-            (yy - dy0) * w..(yy - dy0 + 1) * w
-        };
-        {
-            let vs = &mut self.vsum[a..a + w];
-            vs.iter_mut().for_each(|v| *v = L::default());
-            for j in -(a as isize)..=(a as isize) {
-                let dr = &self.disp[drow(self.y0 as isize + j)];
-                for (v, &dv) in vs.iter_mut().zip(dr) {
-                    *v = v.wadd(dv);
-                }
-            }
-        }
+    fn process<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
+        let (a, wp, n_ring) = (g.a, g.wp, 2 * g.a as isize + 1);
+        let y0 = self.y0 as isize;
+        let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
         for y in self.y0..self.y1 {
-            if y > self.y0 {
-                // Running vertical sum: add the row entering, drop the row leaving.
-                let (add, sub) = (drow(y as isize + a as isize), drow(y as isize - 1 - a as isize));
-                let vs = &mut self.vsum[a..a + w];
-                for ((v, &ad), &sb) in vs.iter_mut().zip(&self.disp[add]).zip(&self.disp[sub]) {
-                    *v = v.wadd(ad).wsub(sb);
+            for (s, slot) in slots.iter().enumerate() {
+                let (ring, vsum) = (&mut self.ring[s], &mut self.vsum[s]);
+                let vs = &mut vsum[a..a + wp];
+                // The D rows entering the window: all 2a+1 on the band's first
+                // row, then one per row (the running vertical sum).
+                let entering = if y == self.y0 {
+                    vs.iter_mut().for_each(|v| *v = L::default());
+                    y0 - a as isize..y0 + a as isize + 1
+                } else {
+                    y as isize + a as isize..y as isize + a as isize + 1
+                };
+                for vy in entering {
+                    let yc = g.clamp_row(vy);
+                    for (q, row) in rows.iter_mut().enumerate().take(2 * g.r + 1) {
+                        let yy = g.clamp_row(yc as isize + q as isize - g.r as isize);
+                        *row = &slot.samples[yy * g.pw()..(yy + 1) * g.pw()];
+                    }
+                    let at = vy.rem_euclid(n_ring) as usize * wp;
+                    let leaving = y != self.y0;
+                    for x0 in (0..wp).step_by(BLOCK) {
+                        let d: [L; BLOCK] = disp_block(&rows[..=2 * g.r], g.r, x0);
+                        let old: &mut [L; BLOCK] = block_mut(ring, at + x0);
+                        let v: &mut [L; BLOCK] = block_mut(vs, x0);
+                        for i in 0..BLOCK {
+                            let out = if leaving { old[i] } else { L::default() };
+                            v[i] = v[i].wadd(d[i]).wsub(out);
+                            old[i] = d[i];
+                        }
+                    }
+                }
+                // Clamp the area sum at the left and right image edges.
+                let (first, last) = (vsum[a], vsum[a + g.w - 1]);
+                vsum[..a].iter_mut().for_each(|v| *v = first);
+                vsum[a + g.w..a + g.w + a].iter_mut().for_each(|v| *v = last);
+                let o = (y - self.y0) * wp;
+                let row = &slot.samples[y * g.pw() + g.r..];
+                let inv = (0xFFFF - slot.plane) as u16;
+                let iqm_row = &mut self.iqm;
+                iqm_row.copy_from_slice(&vsum[..wp]);
+                for j in 1..=2 * a {
+                    for (o, &v) in iqm_row.iter_mut().zip(&vsum[j..j + wp]) {
+                        *o = o.wadd(v);
+                    }
+                }
+                for x0 in (0..wp).step_by(BLOCK) {
+                    let iqm: &[L; BLOCK] = block(iqm_row, x0);
+                    let mut src = [P::default(); BLOCK];
+                    if slot.rgb.is_empty() {
+                        let sm: &[S; BLOCK] = block(row, x0);
+                        for i in 0..BLOCK {
+                            src[i] = P::from_u32(sm[i].to_u32());
+                        }
+                    } else {
+                        let rgb: &[u32; BLOCK] = block(&slot.rgb, y * wp + x0);
+                        for i in 0..BLOCK {
+                            src[i] = P::from_u32(rgb[i]);
+                        }
+                    }
+                    let at = o + x0;
+                    select_block(
+                        iqm,
+                        &src,
+                        StateBlock {
+                            key: block_mut(&mut self.key, at),
+                            aif: block_mut(&mut self.aif, at),
+                            left: block_mut(&mut self.left, at),
+                            right: block_mut(&mut self.right, at),
+                            prev: block_mut(&mut self.prev, at),
+                            sum: block_mut(&mut self.sum, at),
+                        },
+                        inv,
+                        slot.nb,
+                    );
                 }
             }
-            let (l, rr) = (self.vsum[a], self.vsum[a + w - 1]);
-            for i in 0..a {
-                self.vsum[i] = l;
-                self.vsum[a + w + i] = rr;
-            }
-            self.iqm.copy_from_slice(&self.vsum[..w]);
-            for i in 1..=2 * a {
-                for (o, &v) in self.iqm.iter_mut().zip(&self.vsum[i..i + w]) {
-                    *o = o.wadd(v);
-                }
-            }
-            debug_assert!(self.vsum.len() == vw);
-            src_row(y, &mut self.src);
-            let o = (y - self.y0) * w..(y - self.y0 + 1) * w;
-            select_row(
-                &self.iqm,
-                &self.src,
-                &mut self.key[o.clone()],
-                &mut self.aif[o.clone()],
-                &mut self.left[o.clone()],
-                &mut self.right[o.clone()],
-                &mut self.prev[o.clone()],
-                &mut self.sum[o],
-                &mut self.masks,
-                inv,
-                nb,
-            );
         }
+    }
+}
+
+/// All bands and the batch of one lane/sample/pixel combination.
+struct Engine<L: Lane, S: Sample, P: Pix> {
+    g: Geometry,
+    bands: Vec<Band<L, P>>,
+    slots: Vec<Slot<S>>,
+    filled: usize,
+    simd: Simd,
+}
+
+/// Rows per band: enough bands to balance the threads, few enough halo rows.
+fn band_rows(h: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    h.div_ceil(4 * threads).clamp(16, 128).min(h)
+}
+
+impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
+    fn new(c: &StackConfig) -> Self {
+        let w = c.width as usize;
+        let g = Geometry {
+            w,
+            h: c.height as usize,
+            r: c.focus.dispersion_radius as usize,
+            a: c.focus.area_radius as usize,
+            wp: w.div_ceil(BLOCK) * BLOCK,
+        };
+        let rows = band_rows(g.h);
+        let bands = (0..g.h)
+            .step_by(rows)
+            .map(|y0| Band::new(g, y0, (y0 + rows).min(g.h)))
+            .collect();
+        let rgb = if c.format == PixelFormat::Rgb8 { g.wp * g.h } else { 0 };
+        let slots = (0..BATCH)
+            .map(|_| Slot {
+                plane: 0,
+                nb: Neighbour::None,
+                samples: vec![S::default(); g.pw() * g.h],
+                rgb: vec![0; rgb],
+            })
+            .collect();
+        Engine {
+            g,
+            bands,
+            slots,
+            filled: 0,
+            simd: simd_level(),
+        }
+    }
+
+    /// Copies a frame into the next batch slot; `fill(samples_row, rgb_row, y)`
+    /// writes image row y (`w` samples, and `w` packed pixels for RGB).
+    /// Processes the batch when it is full.
+    fn push_with<F>(&mut self, plane: u32, nb: Neighbour, fill: F)
+    where
+        F: Fn(&mut [S], &mut [u32], usize) + Sync,
+    {
+        let g = self.g;
+        let slot = &mut self.slots[self.filled];
+        slot.plane = plane;
+        slot.nb = nb;
+        let mut rgb_rows: Vec<&mut [u32]> = if slot.rgb.is_empty() {
+            (0..g.h).map(|_| <&mut [u32]>::default()).collect()
+        } else {
+            slot.rgb.chunks_mut(g.wp).collect()
+        };
+        slot.samples
+            .par_chunks_mut(g.pw())
+            .zip(rgb_rows.par_iter_mut())
+            .enumerate()
+            .with_min_len(32)
+            .for_each(|(y, (row, rgb))| {
+                let rgb_len = rgb.len().min(g.w);
+                fill(&mut row[g.r..g.r + g.w], &mut rgb[..rgb_len], y);
+                let (first, last) = (row[g.r], row[g.r + g.w - 1]);
+                row[..g.r].iter_mut().for_each(|v| *v = first);
+                row[g.r + g.w..].iter_mut().for_each(|v| *v = last);
+            });
+        self.filled += 1;
+        if self.filled == BATCH {
+            self.flush();
+        }
+    }
+
+    /// Processes the frames waiting in the batch.
+    fn flush(&mut self) {
+        let (g, simd, slots) = (self.g, self.simd, &self.slots[..self.filled]);
+        if slots.is_empty() {
+            return;
+        }
+        self.bands
+            .par_iter_mut()
+            .for_each(|b| b.process_dispatch(simd, g, slots));
+        self.filled = 0;
+    }
+
+    /// Flushes the batch, finalises every pixel into `out` and resets the state.
+    fn finish(&mut self, p: &SweepParams, out: &mut Outputs<P>) {
+        self.flush();
+        let (w, wp) = (self.g.w, self.g.wp);
+        out.resize(w * self.g.h);
+        // Split every output by band rows, then fill the bands in parallel.
+        let mut parts = Vec::with_capacity(self.bands.len());
+        {
+            let mut rest = out.split();
+            for b in &self.bands {
+                let (head, tail) = rest.split_at((b.y1 - b.y0) * w);
+                parts.push(head);
+                rest = tail;
+            }
+        }
+        // HEIGHT by table: a u32 division per pixel would not vectorise.
+        let heights: Vec<u8> = (0..p.planes).map(|k| super::height_of(k, p.planes)).collect();
+        self.bands.par_iter_mut().zip(parts).for_each(|(b, o)| {
+            for y in 0..b.y1 - b.y0 {
+                let (row, state) = (y * w..(y + 1) * w, y * wp..y * wp + w);
+                let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
+                for (x, (((&k, &l), &r), &sum)) in b.key[state.clone()]
+                    .iter()
+                    .zip(&b.left[state.clone()])
+                    .zip(&b.right[state.clone()])
+                    .zip(&b.sum[state.clone()])
+                    .enumerate()
+                {
+                    let plane = 0xFFFF - L::key_inv(k) as u32;
+                    let iqm = L::key_iqm(k);
+                    let sum = L::sum_u64(sum);
+                    let f = finalize_pixel(p, plane, iqm, un(l), un(r), sum as u32, (sum >> 32) as u32);
+                    let i = row.start + x;
+                    o.index[i] = plane as u16;
+                    o.height[i] = heights[plane as usize % heights.len()];
+                    o.peak[i] = iqm;
+                    o.depth[i] = f.depth_um;
+                    o.confidence[i] = f.confidence;
+                }
+                o.aif[row].copy_from_slice(&b.aif[state]);
+            }
+            b.reset();
+        });
+    }
+}
+
+/// Per-pixel outputs of a sweep.
+#[derive(Default)]
+struct Outputs<P> {
+    index: Vec<u16>,
+    height: Vec<u8>,
+    peak: Vec<u32>,
+    depth: Vec<f32>,
+    confidence: Vec<f32>,
+    aif: Vec<P>,
+}
+
+/// Mutable views of a run of [`Outputs`] pixels.
+struct OutputsMut<'a, P> {
+    index: &'a mut [u16],
+    height: &'a mut [u8],
+    peak: &'a mut [u32],
+    depth: &'a mut [f32],
+    confidence: &'a mut [f32],
+    aif: &'a mut [P],
+}
+
+impl<P: Pix> Outputs<P> {
+    fn resize(&mut self, n: usize) {
+        self.index.resize(n, 0);
+        self.height.resize(n, 0);
+        self.peak.resize(n, 0);
+        self.depth.resize(n, 0.0);
+        self.confidence.resize(n, 0.0);
+        self.aif.resize(n, P::default());
+    }
+    fn split(&mut self) -> OutputsMut<'_, P> {
+        OutputsMut {
+            index: &mut self.index,
+            height: &mut self.height,
+            peak: &mut self.peak,
+            depth: &mut self.depth,
+            confidence: &mut self.confidence,
+            aif: &mut self.aif,
+        }
+    }
+}
+
+impl<P> OutputsMut<'_, P> {
+    fn split_at(self, m: usize) -> (Self, Self) {
+        let (a0, a1) = self.index.split_at_mut(m);
+        let (b0, b1) = self.height.split_at_mut(m);
+        let (c0, c1) = self.peak.split_at_mut(m);
+        let (d0, d1) = self.depth.split_at_mut(m);
+        let (e0, e1) = self.confidence.split_at_mut(m);
+        let (f0, f1) = self.aif.split_at_mut(m);
+        (
+            OutputsMut { index: a0, height: b0, peak: c0, depth: d0, confidence: e0, aif: f0 },
+            OutputsMut { index: a1, height: b1, peak: c1, depth: d1, confidence: e1, aif: f1 },
+        )
     }
 }
 
@@ -332,6 +602,10 @@ trait Pix: Copy + Default + Send + Sync + 'static {
     /// `if mask != 0 { new } else { old }`, written as bit operations so that
     /// the loop vectorises; `mask` is all ones or all zeros.
     fn blend(mask: u32, new: Self, old: Self) -> Self;
+    fn from_u32(v: u32) -> Self;
+    /// Takes a reusable buffer out of an earlier AIF, if it has this layout.
+    fn take(pixels: &mut Pixels) -> Vec<Self>;
+    fn into_pixels(v: Vec<Self>) -> Pixels;
 }
 
 impl Pix for u8 {
@@ -339,6 +613,19 @@ impl Pix for u8 {
     fn blend(mask: u32, new: Self, old: Self) -> Self {
         let m = mask as u8;
         (new & m) | (old & !m)
+    }
+    #[inline(always)]
+    fn from_u32(v: u32) -> Self {
+        v as u8
+    }
+    fn take(pixels: &mut Pixels) -> Vec<Self> {
+        match pixels {
+            Pixels::Gray8(v) => std::mem::take(v),
+            _ => Vec::new(),
+        }
+    }
+    fn into_pixels(v: Vec<Self>) -> Pixels {
+        Pixels::Gray8(v)
     }
 }
 
@@ -348,6 +635,19 @@ impl Pix for u16 {
         let m = mask as u16;
         (new & m) | (old & !m)
     }
+    #[inline(always)]
+    fn from_u32(v: u32) -> Self {
+        v as u16
+    }
+    fn take(pixels: &mut Pixels) -> Vec<Self> {
+        match pixels {
+            Pixels::Gray16(v) => std::mem::take(v),
+            _ => Vec::new(),
+        }
+    }
+    fn into_pixels(v: Vec<Self>) -> Pixels {
+        Pixels::Gray16(v)
+    }
 }
 
 impl Pix for u32 {
@@ -355,198 +655,95 @@ impl Pix for u32 {
     fn blend(mask: u32, new: Self, old: Self) -> Self {
         (new & mask) | (old & !mask)
     }
+    #[inline(always)]
+    fn from_u32(v: u32) -> Self {
+        v
+    }
+    fn take(_: &mut Pixels) -> Vec<Self> {
+        Vec::new()
+    }
+    fn into_pixels(v: Vec<Self>) -> Pixels {
+        Pixels::Rgb8(
+            v.iter()
+                .flat_map(|&p| [p as u8, (p >> 8) as u8, (p >> 16) as u8])
+                .collect(),
+        )
+    }
 }
 
-/// Per-row masks of the selection (scratch, one row).
-#[derive(Default)]
-struct RowMasks<L> {
-    /// All ones where the pixel's best plane changed to this frame.
-    better: Vec<L>,
-    /// All ones where the best plane (before this frame) was the previous frame's.
-    prev_best: Vec<L>,
-    /// `better` widened or narrowed to 32 bits, for the AIF blend.
-    better32: Vec<u32>,
+/// One block of the sweep state.
+struct StateBlock<'a, L: Lane, P> {
+    key: &'a mut [L::Key; BLOCK],
+    aif: &'a mut [P; BLOCK],
+    left: &'a mut [L; BLOCK],
+    right: &'a mut [L; BLOCK],
+    prev: &'a mut [L; BLOCK],
+    sum: &'a mut [L::Sum; BLOCK],
 }
 
-/// The running max-focus selection over one row, branch-free; also keeps the
-/// focus values beside the best plane for the sub-plane refinement. Split into
-/// loops of one lane width each, which is what lets them vectorise.
-#[allow(clippy::too_many_arguments)]
+/// `if m { a } else { b }` for lanes, with `m` all ones or all zeros.
 #[inline(always)]
-fn select_row<L: Lane, P: Pix>(
-    iqm: &[L],
-    src: &[P],
-    key: &mut [L::Key],
-    aif: &mut [P],
-    left: &mut [L],
-    right: &mut [L],
-    prev: &mut [L],
-    sum: &mut [L::Sum],
-    masks: &mut RowMasks<L>,
-    inv: u16,
-    nb: Neighbour,
-) {
-    let ones = L::UNKNOWN;
-    let zero = L::default();
+fn pick<L: Lane>(m: L, a: L, b: L) -> L {
+    L::or(L::and(m, a), L::and(L::not(m), b))
+}
+
+/// The running max-focus selection over one block, branch-free (the CPU twin
+/// of `select.wgsl`): the packed key `IQM << 16 | (0xFFFF − k)` makes "greater,
+/// lowest plane wins ties" one comparison. It also keeps the focus values
+/// beside the best plane (`left` at k*−1, `right` at k*+1) when frames arrive
+/// in plane order, and the running focus sum for the confidence.
+#[inline(always)]
+fn select_block<L: Lane, P: Pix>(iqm: &[L; BLOCK], src: &[P; BLOCK], st: StateBlock<'_, L, P>, inv: u16, nb: Neighbour) {
+    let (ones, zero) = (L::UNKNOWN, L::default());
     // The best plane before this frame was the previous frame's (k ∓ 1).
     let was_best = match nb {
         Neighbour::Below => inv.wrapping_add(1),
         Neighbour::Above => inv.wrapping_sub(1),
         Neighbour::None => 0,
     };
-    for (((k, &v), b), pb) in key
-        .iter_mut()
-        .zip(iqm)
-        .zip(masks.better.iter_mut())
-        .zip(masks.prev_best.iter_mut())
-    {
-        let old = *k;
-        let new = v.key(inv);
-        *b = if new > old { ones } else { zero };
-        *pb = if L::key_inv(old) == was_best { ones } else { zero };
-        *k = new.max(old);
+    for i in 0..BLOCK {
+        st.key[i] = iqm[i].key(inv).max(st.key[i]);
     }
-    for (b32, &b) in masks.better32.iter_mut().zip(&masks.better) {
-        *b32 = 0u32.wrapping_sub(b.to_u32() & 1);
+    // After the update, "this frame is the new best" is `key == new` (planes
+    // are unique within a sweep), and where it is not, the key is the old one:
+    // each loop below re-derives what it needs instead of keeping masks, and
+    // each works in one lane width, which is what lets it vectorise.
+    let better = |i: usize| st.key[i] == iqm[i].key(inv);
+    for i in 0..BLOCK {
+        let m = if better(i) { u32::MAX } else { 0 };
+        st.aif[i] = P::blend(m, src[i], st.aif[i]);
     }
-    for ((a, &s), &m) in aif.iter_mut().zip(src).zip(&masks.better32) {
-        *a = P::blend(m, s, *a);
+    for i in 0..BLOCK {
+        st.sum[i] = st.sum[i] + iqm[i].sum_of();
     }
-    for (sm, &v) in sum.iter_mut().zip(iqm) {
-        *sm = *sm + v.sum_of();
-    }
-    // Which neighbour the previous frame (in `prev`) is, and which one this
-    // frame (`v`) becomes when the best plane stays the previous frame's.
-    let (towards_prev, towards_this) = match nb {
-        Neighbour::Below => (&mut *left, &mut *right),
-        Neighbour::Above => (&mut *right, &mut *left),
+    let mask = |b: bool| if b { ones } else { zero };
+    match nb {
         Neighbour::None => {
-            for ((l, r), &b) in left.iter_mut().zip(right.iter_mut()).zip(&masks.better) {
-                *l = L::or(L::and(b, ones), L::and(L::not(b), *l));
-                *r = L::or(L::and(b, ones), L::and(L::not(b), *r));
-            }
-            prev.copy_from_slice(iqm);
-            return;
-        }
-    };
-    for (((tp, &p), &b), tt) in towards_prev
-        .iter_mut()
-        .zip(prev.iter())
-        .zip(&masks.better)
-        .zip(towards_this.iter_mut())
-    {
-        *tp = L::or(L::and(b, p), L::and(L::not(b), *tp));
-        // New best: the other side is not seen yet.
-        *tt = L::or(L::and(b, ones), L::and(L::not(b), *tt));
-    }
-    for (((tt, &v), &b), &pb) in towards_this
-        .iter_mut()
-        .zip(iqm)
-        .zip(&masks.better)
-        .zip(&masks.prev_best)
-    {
-        let take = L::and(L::not(b), pb);
-        *tt = L::or(L::and(take, v), L::and(L::not(take), *tt));
-    }
-    prev.copy_from_slice(iqm);
-}
-
-/// All bands of one lane/sample/pixel combination.
-struct Engine<L: Lane, S: Sample, P: Pix> {
-    g: Geometry,
-    bands: Vec<Band<L, S, P>>,
-    /// Luma rows of the current frame (Rgb8 only).
-    luma: Vec<u8>,
-}
-
-impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
-    fn new(c: &StackConfig) -> Self {
-        let g = Geometry {
-            w: c.width as usize,
-            h: c.height as usize,
-            r: c.focus.dispersion_radius as usize,
-            a: c.focus.area_radius as usize,
-        };
-        let threads = rayon::current_num_threads().max(1);
-        let rows = g.h.div_ceil(4 * threads).max(16).min(g.h);
-        let bands = (0..g.h)
-            .step_by(rows)
-            .map(|y0| Band::new(g, y0, (y0 + rows).min(g.h)))
-            .collect();
-        let luma = if c.format == PixelFormat::Rgb8 {
-            vec![0; g.w * g.h]
-        } else {
-            Vec::new()
-        };
-        Engine { g, bands, luma }
-    }
-
-    fn run<'a, R, F>(&mut self, row: &R, src_row: &F, plane: u32, nb: Neighbour)
-    where
-        R: Fn(usize) -> &'a [S] + Sync,
-        F: Fn(usize, &mut [P]) + Sync,
-    {
-        let g = self.g;
-        let simd = simd_level();
-        self.bands.par_iter_mut().for_each(|b| {
-            dispatch(simd, || b.push(g, row, src_row, plane, nb));
-        });
-    }
-
-    fn finish(&mut self, p: &SweepParams) -> (Vec<u16>, Vec<u8>, Vec<u32>, Vec<f32>, Vec<f32>, Vec<P>) {
-        let n = self.g.w * self.g.h;
-        let mut index = vec![0u16; n];
-        let mut height = vec![0u8; n];
-        let mut peak = vec![0u32; n];
-        let mut depth = vec![0f32; n];
-        let mut conf = vec![0f32; n];
-        let mut aif = vec![P::default(); n];
-        let w = self.g.w;
-        // Split every output by band rows, then fill the bands in parallel.
-        let mut parts = Vec::with_capacity(self.bands.len());
-        {
-            let (mut ix, mut he, mut pe, mut de, mut co, mut ai) = (
-                &mut index[..],
-                &mut height[..],
-                &mut peak[..],
-                &mut depth[..],
-                &mut conf[..],
-                &mut aif[..],
-            );
-            for b in &self.bands {
-                let m = (b.y1 - b.y0) * w;
-                let (a0, a1) = std::mem::take(&mut ix).split_at_mut(m);
-                let (b0, b1) = std::mem::take(&mut he).split_at_mut(m);
-                let (c0, c1) = std::mem::take(&mut pe).split_at_mut(m);
-                let (d0, d1) = std::mem::take(&mut de).split_at_mut(m);
-                let (e0, e1) = std::mem::take(&mut co).split_at_mut(m);
-                let (f0, f1) = std::mem::take(&mut ai).split_at_mut(m);
-                parts.push((a0, b0, c0, d0, e0, f0));
-                (ix, he, pe, de, co, ai) = (a1, b1, c1, d1, e1, f1);
+            for i in 0..BLOCK {
+                let b = mask(st.key[i] == iqm[i].key(inv));
+                st.left[i] = pick(b, ones, st.left[i]);
+                st.right[i] = pick(b, ones, st.right[i]);
             }
         }
-        self.bands
-            .par_iter_mut()
-            .zip(parts)
-            .for_each(|(b, (ix, he, pe, de, co, ai))| {
-                for i in 0..b.key.len() {
-                    let k = b.key[i];
-                    let plane = 0xFFFF - L::key_inv(k) as u32;
-                    let iqm = L::key_iqm(k);
-                    let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
-                    let s = L::sum_u64(b.sum[i]);
-                    let f = finalize_pixel(p, plane, iqm, un(b.left[i]), un(b.right[i]), s as u32, (s >> 32) as u32);
-                    ix[i] = plane as u16;
-                    he[i] = f.height;
-                    pe[i] = iqm;
-                    de[i] = f.depth_um;
-                    co[i] = f.confidence;
-                }
-                ai.copy_from_slice(&b.aif);
-                b.reset();
-            });
-        (index, height, peak, depth, conf, aif)
+        // `towards_prev` is the neighbour the previous frame was; `towards_this`
+        // the one this frame becomes while the best plane stays the previous one.
+        Neighbour::Below | Neighbour::Above => {
+            let (towards_prev, towards_this) = if nb == Neighbour::Below {
+                (&mut *st.left, &mut *st.right)
+            } else {
+                (&mut *st.right, &mut *st.left)
+            };
+            for i in 0..BLOCK {
+                let k = st.key[i];
+                let b = mask(k == iqm[i].key(inv));
+                let prev_best = mask(L::key_inv(k) == was_best);
+                towards_prev[i] = pick(b, st.prev[i], towards_prev[i]);
+                // A new best has not seen its other side yet.
+                towards_this[i] = pick(b, ones, pick(prev_best, iqm[i], towards_this[i]));
+            }
+        }
     }
+    *st.prev = *iqm;
 }
 
 /// Which vector extension the hot loops are compiled for at run time.
@@ -555,36 +752,23 @@ enum Simd {
     Baseline,
     #[cfg(target_arch = "x86_64")]
     Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
 }
 
 fn simd_level() -> Simd {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") {
+        let forced = std::env::var("ALLFOCUS_SIMD").ok();
+        let allow = |level: &str| forced.as_deref().is_none_or(|f| f == level);
+        if allow("avx512") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512f") {
+            return Simd::Avx512;
+        }
+        if allow("avx2") && std::is_x86_feature_detected!("avx2") {
             return Simd::Avx2;
         }
     }
     Simd::Baseline
-}
-
-/// Runs `f` compiled for the detected vector extension. Rust has no portable
-/// way to multiversion a generic closure, and the `multiversion` crate does not
-/// take closures, so this is the few lines it takes by hand: `f` is inlined into
-/// a `#[target_feature]` function.
-#[inline(always)]
-fn dispatch<F: FnOnce()>(simd: Simd, f: F) {
-    match simd {
-        Simd::Baseline => f(),
-        #[cfg(target_arch = "x86_64")]
-        Simd::Avx2 => {
-            #[target_feature(enable = "avx2")]
-            unsafe fn avx2<F: FnOnce()>(f: F) {
-                f()
-            }
-            // SAFETY: only reached when the CPU reports AVX2.
-            unsafe { avx2(f) }
-        }
-    }
 }
 
 enum Inner {
@@ -620,26 +804,32 @@ impl CpuStacker {
     }
 }
 
-/// Row `y` of a tightly packed `w`-wide image.
-fn rows<'a, T: Sync>(data: &'a [T], w: usize) -> impl Fn(usize) -> &'a [T] + Sync + 'a {
-    move |y| &data[y * w..(y + 1) * w]
+fn copy_gray<T: Copy>(data: &[T], w: usize) -> impl Fn(&mut [T], &mut [u32], usize) + Sync + '_
+where
+    T: Sync,
+{
+    move |row, _, y| row.copy_from_slice(&data[y * w..(y + 1) * w])
+}
+
+fn copy_rgb(data: &[u8], w: usize) -> impl Fn(&mut [u8], &mut [u32], usize) + Sync + '_ {
+    move |row, rgb, y| {
+        let src = &data[3 * y * w..3 * (y + 1) * w];
+        for ((l, p), px) in row.iter_mut().zip(rgb.iter_mut()).zip(src.chunks_exact(3)) {
+            *l = luma(px[0], px[1], px[2]);
+            *p = px[0] as u32 | (px[1] as u32) << 8 | (px[2] as u32) << 16;
+        }
+    }
 }
 
 impl SweepEngine for CpuStacker {
     fn push(&mut self, frame: FrameView<'_>, plane: u32, nb: Neighbour) -> Result<()> {
         let w = self.config.width as usize;
         match (&mut self.inner, frame.pixels()) {
-            (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => {
-                e.run(&rows(s, w), &|y, out: &mut [u8]| out.copy_from_slice(&s[y * w..(y + 1) * w]), plane, nb)
-            }
-            (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => {
-                e.run(&rows(s, w), &|y, out: &mut [u8]| out.copy_from_slice(&s[y * w..(y + 1) * w]), plane, nb)
-            }
-            (Inner::Gray16(e), PixelSlice::Gray16(s)) => {
-                e.run(&rows(s, w), &|y, out: &mut [u16]| out.copy_from_slice(&s[y * w..(y + 1) * w]), plane, nb)
-            }
-            (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => rgb_push(e, s, w, plane, nb),
-            (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => rgb_push(e, s, w, plane, nb),
+            (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => e.push_with(plane, nb, copy_gray(s, w)),
+            (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => e.push_with(plane, nb, copy_gray(s, w)),
+            (Inner::Gray16(e), PixelSlice::Gray16(s)) => e.push_with(plane, nb, copy_gray(s, w)),
+            (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => e.push_with(plane, nb, copy_rgb(s, w)),
+            (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => e.push_with(plane, nb, copy_rgb(s, w)),
             _ => {
                 return Err(crate::error::Error::FormatMismatch {
                     want: self.config.format,
@@ -651,67 +841,58 @@ impl SweepEngine for CpuStacker {
     }
 
     fn finish(&mut self, planes_pushed: u32) -> Result<StackResult> {
-        let p = self.params;
-        let (w, h) = (self.config.width, self.config.height);
-        let (index, height_map, peak, depth_um, confidence, aif) = match &mut self.inner {
-            Inner::Gray8Narrow(e) => {
-                let (a, b, c, d, f, px) = e.finish(&p);
-                (a, b, c, d, f, Frame::new(w, h, Pixels::Gray8(px))?)
-            }
-            Inner::Gray8Wide(e) => {
-                let (a, b, c, d, f, px) = e.finish(&p);
-                (a, b, c, d, f, Frame::new(w, h, Pixels::Gray8(px))?)
-            }
-            Inner::Gray16(e) => {
-                let (a, b, c, d, f, px) = e.finish(&p);
-                (a, b, c, d, f, Frame::new(w, h, Pixels::Gray16(px))?)
-            }
-            Inner::Rgb8Narrow(e) => {
-                let (a, b, c, d, f, px) = e.finish(&p);
-                (a, b, c, d, f, Frame::new(w, h, Pixels::Rgb8(unpack_rgb(&px)))?)
-            }
-            Inner::Rgb8Wide(e) => {
-                let (a, b, c, d, f, px) = e.finish(&p);
-                (a, b, c, d, f, Frame::new(w, h, Pixels::Rgb8(unpack_rgb(&px)))?)
-            }
-        };
-        Ok(StackResult {
-            width: w,
-            height: h,
+        let p = &self.params;
+        let mut out = StackResult {
+            width: p.width,
+            height: p.height,
             planes: p.planes,
             swing_um: self.config.swing_um,
             planes_pushed,
-            aif,
-            index,
-            height_map,
-            peak,
-            depth_um,
-            confidence,
-        })
+            aif: Frame::zeros(p.width, p.height, self.config.format)?,
+            index: Vec::new(),
+            height_map: Vec::new(),
+            peak: Vec::new(),
+            depth_um: Vec::new(),
+            confidence: Vec::new(),
+        };
+        self.finish_into(planes_pushed, &mut out)?;
+        Ok(out)
+    }
+
+    fn finish_into(&mut self, planes_pushed: u32, out: &mut StackResult) -> Result<()> {
+        let p = self.params;
+        match &mut self.inner {
+            Inner::Gray8Narrow(e) => finish_engine(e, &p, out)?,
+            Inner::Gray8Wide(e) => finish_engine(e, &p, out)?,
+            Inner::Gray16(e) => finish_engine(e, &p, out)?,
+            Inner::Rgb8Narrow(e) => finish_engine(e, &p, out)?,
+            Inner::Rgb8Wide(e) => finish_engine(e, &p, out)?,
+        }
+        out.width = p.width;
+        out.height = p.height;
+        out.planes = p.planes;
+        out.swing_um = self.config.swing_um;
+        out.planes_pushed = planes_pushed;
+        Ok(())
     }
 }
 
-fn rgb_push<L: Lane>(e: &mut Engine<L, u8, u32>, s: &[u8], w: usize, plane: u32, nb: Neighbour) {
-    let mut luma_buf = std::mem::take(&mut e.luma);
-    luma_buf
-        .par_chunks_mut(w)
-        .zip(s.par_chunks(3 * w))
-        .for_each(|(l, rgb)| {
-            for (o, px) in l.iter_mut().zip(rgb.chunks_exact(3)) {
-                *o = luma(px[0], px[1], px[2]);
-            }
-        });
-    let src = |y: usize, out: &mut [u32]| {
-        for (o, px) in out.iter_mut().zip(s[3 * y * w..3 * (y + 1) * w].chunks_exact(3)) {
-            *o = px[0] as u32 | (px[1] as u32) << 8 | (px[2] as u32) << 16;
-        }
+/// Finishes `e` into `out`, reusing `out`'s buffers.
+fn finish_engine<L: Lane, S: Sample, P: Pix>(e: &mut Engine<L, S, P>, p: &SweepParams, out: &mut StackResult) -> Result<()> {
+    let mut o = Outputs {
+        index: std::mem::take(&mut out.index),
+        height: std::mem::take(&mut out.height_map),
+        peak: std::mem::take(&mut out.peak),
+        depth: std::mem::take(&mut out.depth_um),
+        confidence: std::mem::take(&mut out.confidence),
+        aif: P::take(out.aif.pixels_mut()),
     };
-    e.run(&rows(&luma_buf, w), &src, plane, nb);
-    e.luma = luma_buf;
-}
-
-fn unpack_rgb(px: &[u32]) -> Vec<u8> {
-    px.iter()
-        .flat_map(|&p| [p as u8, (p >> 8) as u8, (p >> 16) as u8])
-        .collect()
+    e.finish(p, &mut o);
+    out.aif = Frame::new(p.width, p.height, P::into_pixels(o.aif))?;
+    out.index = o.index;
+    out.height_map = o.height;
+    out.peak = o.peak;
+    out.depth_um = o.depth;
+    out.confidence = o.confidence;
+    Ok(())
 }

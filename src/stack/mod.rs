@@ -161,21 +161,38 @@ pub fn height_of(plane: u32, planes: u32) -> u8 {
     ((256 * plane) / planes) as u8
 }
 
+/// Natural logarithm of a positive, normal f32, by its exponent and the
+/// series `ln m = 2·atanh((m−1)/(m+1))` on the mantissa m ∈ [1, 2) (absolute
+/// error below 2·10⁻⁶). Hand-written rather than `f32::ln` because libm's call
+/// does not vectorise and dominated the finalisation; the shader uses the
+/// same series, so both backends round alike.
+#[inline(always)]
+pub fn fast_ln(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let exponent = ((bits >> 23) & 0xff) as i32 - 127;
+    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    let t = (m - 1.0) / (m + 1.0);
+    let t2 = t * t;
+    let series = 1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0))));
+    exponent as f32 * std::f32::consts::LN_2 + 2.0 * t * series
+}
+
 /// Sub-plane offset of the focus peak from the values at k*−1, k*, k*+1: a
 /// 3-point Gaussian fit `δ = (ln l − ln r) / (2 (ln l − 2 ln c + ln r))`, the
 /// parabola `δ = (l − r) / (2 (l − 2c + r))` where a value is zero, 0 where the
 /// curve is flat; clamped to ±½. Written in f32 exactly as the shader is.
-#[inline]
+#[inline(always)]
 pub fn peak_offset(left: u32, centre: u32, right: u32) -> f32 {
     let (l, c, r) = (left as f32, centre as f32, right as f32);
-    let (num, den) = if left > 0 && centre > 0 && right > 0 {
-        let (ll, lc, lr) = (l.ln(), c.ln(), r.ln());
-        (ll - lr, 2.0 * (ll - 2.0 * lc + lr))
-    } else {
-        (l - r, 2.0 * (l - 2.0 * c + r))
-    };
+    // Both fits are computed and one is selected, so that loops over pixels
+    // vectorise; the one not selected may be garbage (ln 0, a zero divisor).
+    let gaussian = left > 0 && centre > 0 && right > 0;
+    let (ll, lc, lr) = (fast_ln(l), fast_ln(c), fast_ln(r));
+    let num = if gaussian { ll - lr } else { l - r };
+    let den = if gaussian { 2.0 * (ll - 2.0 * lc + lr) } else { 2.0 * (l - 2.0 * c + r) };
+    let offset = num / den;
     if den < 0.0 {
-        (num / den).clamp(-0.5, 0.5)
+        offset.clamp(-0.5, 0.5)
     } else {
         0.0
     }
@@ -187,6 +204,7 @@ pub fn peak_offset(left: u32, centre: u32, right: u32) -> f32 {
 /// 0 for a flat curve (texture-less, noise only), towards 1 for a sharp, lone
 /// peak. The mean is over all N planes (`sum / N`), so it does not depend on
 /// the push order.
+#[inline(always)]
 pub fn finalize_pixel(
     p: &SweepParams,
     best_plane: u32,
@@ -197,19 +215,13 @@ pub fn finalize_pixel(
     sum_hi: u32,
 ) -> Finalized {
     let interior = best_plane > 0 && best_plane + 1 < p.planes;
-    let offset = if interior && left != UNKNOWN && right != UNKNOWN {
-        peak_offset(left, best_iqm, right)
-    } else {
-        0.0
-    };
-    let depth_um = (best_plane as f32 + offset) * p.plane_um;
-    let confidence = if best_iqm > 0 {
-        let sum = sum_hi as f32 * 4294967296.0 + sum_lo as f32;
-        let mean = sum / p.planes as f32;
-        (1.0 - mean / best_iqm as f32).max(0.0)
-    } else {
-        0.0
-    };
+    let refine = interior && left != UNKNOWN && right != UNKNOWN;
+    let offset = peak_offset(left, best_iqm, right);
+    let depth_um = (best_plane as f32 + if refine { offset } else { 0.0 }) * p.plane_um;
+    let sum = sum_hi as f32 * 4294967296.0 + sum_lo as f32;
+    let mean = sum / p.planes as f32;
+    let ratio = (1.0 - mean / best_iqm as f32).max(0.0);
+    let confidence = if best_iqm > 0 { ratio } else { 0.0 };
     Finalized {
         height: height_of(best_plane, p.planes),
         depth_um,
@@ -265,6 +277,12 @@ pub struct BackendChoice {
 pub(crate) trait SweepEngine: Send {
     fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()>;
     fn finish(&mut self, planes_pushed: u32) -> Result<StackResult>;
+    /// [`SweepEngine::finish`] into an earlier result's buffers, where the
+    /// engine can reuse them.
+    fn finish_into(&mut self, planes_pushed: u32, out: &mut StackResult) -> Result<()> {
+        *out = self.finish(planes_pushed)?;
+        Ok(())
+    }
 }
 
 /// The streaming stacker, on either backend.
@@ -406,9 +424,24 @@ impl Stacker {
             return Err(Error::EmptyStack);
         }
         let result = self.engine.finish(self.pushed_count as u32)?;
+        self.reset_sweep();
+        Ok(result)
+    }
+
+    /// [`Stacker::finish`] into the buffers of an earlier result, which a
+    /// real-time loop keeps to avoid allocating every sweep.
+    pub fn finish_into(&mut self, out: &mut StackResult) -> Result<()> {
+        if self.pushed_count == 0 {
+            return Err(Error::EmptyStack);
+        }
+        self.engine.finish_into(self.pushed_count as u32, out)?;
+        self.reset_sweep();
+        Ok(())
+    }
+
+    fn reset_sweep(&mut self) {
         self.pushed.iter_mut().for_each(|p| *p = false);
         self.pushed_count = 0;
         self.last_plane = None;
-        Ok(result)
     }
 }
