@@ -55,13 +55,19 @@ fn bench(c: &mut Criterion) {
     for size in [512u32, 1024, 2048] {
         let frames = frames(size);
         let config = StackConfig::new(size, size, PixelFormat::Gray8, PLANES);
-        group.throughput(Throughput::Elements(size as u64 * size as u64 * PLANES as u64));
+        group.throughput(Throughput::Elements(
+            size as u64 * size as u64 * PLANES as u64,
+        ));
         let mut cpu = Stacker::new(config, Backend::Cpu).expect("cpu stacker");
-        group.bench_with_input(BenchmarkId::new("cpu", size), &frames, |b, f| b.iter(|| sweep(&mut cpu, f)));
+        group.bench_with_input(BenchmarkId::new("cpu", size), &frames, |b, f| {
+            b.iter(|| sweep(&mut cpu, f))
+        });
         if let Some(ctx) = &gpu {
             match Stacker::with_gpu(config, ctx.clone(), GpuOptions::default()) {
                 Ok(mut g) => {
-                    group.bench_with_input(BenchmarkId::new("gpu", size), &frames, |b, f| b.iter(|| sweep(&mut g, f)))
+                    group.bench_with_input(BenchmarkId::new("gpu", size), &frames, |b, f| {
+                        b.iter(|| sweep(&mut g, f))
+                    })
                 }
                 Err(e) => eprintln!("SKIP gpu {size}: {e}"),
             };

@@ -17,19 +17,28 @@ fn main() -> Result<(), allfocus::Error> {
         .map(|_| {
             let mut v = vec![0u8; n * format.channels()];
             for b in v.iter_mut() {
-                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 *b = (seed >> 56) as u8;
             }
             match format {
                 PixelFormat::Gray8 => Frame::gray8(size, size, v).unwrap(),
                 PixelFormat::Rgb8 => Frame::rgb8(size, size, v).unwrap(),
-                PixelFormat::Gray16 => Frame::gray16(size, size, v.iter().map(|&b| (b as u16) << 8).collect()).unwrap(),
+                PixelFormat::Gray16 => {
+                    Frame::gray16(size, size, v.iter().map(|&b| (b as u16) << 8).collect()).unwrap()
+                }
             }
         })
         .collect();
     let config = StackConfig::new(size, size, format, planes);
     let mut s = Stacker::new(config, Backend::Cpu)?;
-    let mut out = { for (k, f) in frames.iter().enumerate() { s.push(f, k)?; } s.finish()? };
+    let mut out = {
+        for (k, f) in frames.iter().enumerate() {
+            s.push(f, k)?;
+        }
+        s.finish()?
+    };
     let mut times = Vec::new();
     let mut fin = Vec::new();
     for _ in 0..40 {
@@ -48,6 +57,11 @@ fn main() -> Result<(), allfocus::Error> {
     println!("min sweep {:.3} ms", times[0] * 1e3);
     let med = times[times.len() / 2];
     let ns = med * 1e9 / (n as f64 * planes as f64);
-    println!("{size}x{size}x{planes} {format:?}: median sweep {:.3} ms, {:.0} frames/s, {:.3} ns/px", med * 1e3, planes as f64 / med, ns);
+    println!(
+        "{size}x{size}x{planes} {format:?}: median sweep {:.3} ms, {:.0} frames/s, {:.3} ns/px",
+        med * 1e3,
+        planes as f64 / med,
+        ns
+    );
     Ok(())
 }

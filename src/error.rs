@@ -47,7 +47,11 @@ pub enum Error {
     #[error("GPU error: {0}")]
     Gpu(String),
     #[error("{what} needs {bytes} bytes, beyond the device limit of {limit} bytes")]
-    DeviceLimit { what: String, bytes: u64, limit: u64 },
+    DeviceLimit {
+        what: String,
+        bytes: u64,
+        limit: u64,
+    },
 }
 
 /// Shorthand used across the crate.

@@ -82,7 +82,8 @@ fn clamp_coord(v: i64, n: u32) -> usize {
 /// a pixel and its (2r+1)² neighbourhood, edges clamped. Slow and obviously right.
 pub fn dispersion_reference(frame: &FrameView<'_>, r: u32, x: u32, y: u32) -> u32 {
     let (w, h) = (frame.width(), frame.height());
-    let at = |xx: i64, yy: i64| frame.focus_value(clamp_coord(yy, h) * w as usize + clamp_coord(xx, w));
+    let at =
+        |xx: i64, yy: i64| frame.focus_value(clamp_coord(yy, h) * w as usize + clamp_coord(xx, w));
     let c = at(x as i64, y as i64);
     let r = r as i64;
     let mut d = 0u32;

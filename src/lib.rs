@@ -21,12 +21,14 @@
 //! # Ok::<(), allfocus::Error>(())
 //! ```
 
+pub mod acquire;
 pub mod error;
+pub mod eval;
+pub mod ffi;
 pub mod focus;
 pub mod frame;
 pub mod gpu;
 pub mod io;
-pub mod eval;
 pub mod sim;
 pub mod stack;
 

@@ -1,1 +1,131 @@
-fn main(){}
+//! The `allfocus` command: stack focal sweeps into All-In-Focus images and
+//! depth maps, benchmark the backends, list GPU adapters, run the demo.
+//!
+//! Every failure ends with exactly one `error: …` line on stderr and a
+//! non-zero exit status.
+
+mod cli;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "allfocus",
+    version,
+    about = "Real-time All-In-Focus imaging and HEIGHT maps from focal stacks, on wgpu and a fast CPU path"
+)]
+struct Cli {
+    /// Log progress on stderr (info level; RUST_LOG overrides).
+    #[arg(long, short, global = true)]
+    verbose: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Stack one sweep into aif, height, index, depth, confidence and summary.json.
+    Stack(cli::stack::StackArgs),
+    /// Measure steady-state sweep throughput per backend on synthetic frames.
+    Bench(cli::bench::BenchArgs),
+    /// List the adapters wgpu sees and which one `--backend auto` picks.
+    Info(cli::info::InfoArgs),
+    /// Render a synthetic sweep, stack it and write everything to a folder.
+    Demo(cli::demo_cmd::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => return usage_error(e),
+    };
+    // Other crates (wgpu) stay quiet unless asked: a failure must read as
+    // exactly one `error:` line.
+    let filter = if cli.verbose {
+        "warn,allfocus=info"
+    } else {
+        "allfocus=warn"
+    };
+    let _runtime_dir = RuntimeDir::ensure();
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or(filter))
+        .format_timestamp(None)
+        .init();
+    let result = match cli.command {
+        Command::Stack(args) => cli::stack::run(args),
+        Command::Bench(args) => cli::bench::run(args),
+        Command::Info(args) => cli::info::run(args),
+        Command::Demo(args) => cli::demo_cmd::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", cli::one_line(&message(&e)));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Help and version go to stdout as usual; a usage error becomes one line.
+fn usage_error(e: clap::Error) -> ExitCode {
+    use clap::error::ErrorKind;
+    if !e.use_stderr() || e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+        e.exit();
+    }
+    let text = e.render().to_string();
+    let first = text.split("\n\n").next().unwrap_or_default();
+    let line = cli::one_line(first);
+    let line = line.strip_prefix("error: ").unwrap_or(&line);
+    eprintln!("error: {line} (see --help)");
+    ExitCode::from(2)
+}
+
+/// The error and its causes, "outer: inner", skipping a cause whose text the
+/// message already holds (many errors print their source themselves).
+fn message(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+/// Mesa's Vulkan drivers print "XDG_RUNTIME_DIR is invalid or not set" when
+/// that variable is missing (headless servers, containers). Where it is, this
+/// points it at a private 0700 directory for the life of the process, so that
+/// stderr carries only allfocus's own lines. Removed on drop.
+struct RuntimeDir(Option<std::path::PathBuf>);
+
+impl RuntimeDir {
+    fn ensure() -> Self {
+        if std::env::var_os("XDG_RUNTIME_DIR").is_some() || !cfg!(unix) {
+            return RuntimeDir(None);
+        }
+        let dir = std::env::temp_dir().join(format!("allfocus-runtime-{}", std::process::id()));
+        let mut builder = std::fs::DirBuilder::new();
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+        if builder.create(&dir).is_err() {
+            return RuntimeDir(None);
+        }
+        // Still single-threaded here: nothing else reads the environment.
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
+        RuntimeDir(Some(dir))
+    }
+}
+
+impl Drop for RuntimeDir {
+    fn drop(&mut self) {
+        if let Some(dir) = &self.0 {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
+}

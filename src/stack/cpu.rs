@@ -16,9 +16,15 @@
 //! Lanes are u16 whenever the largest possible IQM fits (8-bit input with the
 //! paper's radii), u32 otherwise; the state is O(1) per pixel.
 
+// Block loops index several fixed-size arrays by the same lane `i`, as the
+// shaders do; that form is what LLVM turns into vector code.
+#![allow(clippy::needless_range_loop)]
+
 use rayon::prelude::*;
 
-use super::{finalize_pixel, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN};
+use super::{
+    finalize_pixel, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
+};
 use crate::error::Result;
 use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 
@@ -180,7 +186,6 @@ impl Sample for u16 {
     }
 }
 
-
 /// One frame of the batch: its plane, how it neighbours the previous push,
 /// its focus samples as edge-padded rows (`pw` wide) and, for RGB, its packed
 /// pixels (`wp` wide).
@@ -218,11 +223,15 @@ impl Geometry {
 }
 
 fn block<T, const B: usize>(s: &[T], at: usize) -> &[T; B] {
-    s[at..at + B].try_into().expect("rows are padded to whole blocks")
+    s[at..at + B]
+        .try_into()
+        .expect("rows are padded to whole blocks")
 }
 
 fn block_mut<T, const B: usize>(s: &mut [T], at: usize) -> &mut [T; B] {
-    (&mut s[at..at + B]).try_into().expect("rows are padded to whole blocks")
+    (&mut s[at..at + B])
+        .try_into()
+        .expect("rows are padded to whole blocks")
 }
 
 /// D of paper A Eq. (1) for one block of a row: `Σ |I(x,y) − I(x+p, y+q)|` over
@@ -278,8 +287,12 @@ impl<L: Lane, P: Pix> Band<L, P> {
             right: vec![L::UNKNOWN; n],
             prev: vec![L::default(); n],
             sum: vec![L::Sum::default(); n],
-            ring: (0..BATCH).map(|_| vec![L::default(); (2 * g.a + 1) * g.wp]).collect(),
-            vsum: (0..BATCH).map(|_| vec![L::default(); g.wp + 2 * g.a]).collect(),
+            ring: (0..BATCH)
+                .map(|_| vec![L::default(); (2 * g.a + 1) * g.wp])
+                .collect(),
+            vsum: (0..BATCH)
+                .map(|_| vec![L::default(); g.wp + 2 * g.a])
+                .collect(),
             iqm: vec![L::default(); g.wp],
         }
     }
@@ -354,7 +367,9 @@ impl<L: Lane, P: Pix> Band<L, P> {
                 // Clamp the area sum at the left and right image edges.
                 let (first, last) = (vsum[a], vsum[a + g.w - 1]);
                 vsum[..a].iter_mut().for_each(|v| *v = first);
-                vsum[a + g.w..a + g.w + a].iter_mut().for_each(|v| *v = last);
+                vsum[a + g.w..a + g.w + a]
+                    .iter_mut()
+                    .for_each(|v| *v = last);
                 let o = (y - self.y0) * wp;
                 let row = &slot.samples[y * g.pw() + g.r..];
                 let inv = (0xFFFF - slot.plane) as u16;
@@ -430,7 +445,11 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             .step_by(rows)
             .map(|y0| Band::new(g, y0, (y0 + rows).min(g.h)))
             .collect();
-        let rgb = if c.format == PixelFormat::Rgb8 { g.wp * g.h } else { 0 };
+        let rgb = if c.format == PixelFormat::Rgb8 {
+            g.wp * g.h
+        } else {
+            0
+        };
         let slots = (0..BATCH)
             .map(|_| Slot {
                 plane: 0,
@@ -510,7 +529,9 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             }
         }
         // HEIGHT by table: a u32 division per pixel would not vectorise.
-        let heights: Vec<u8> = (0..p.planes).map(|k| super::height_of(k, p.planes)).collect();
+        let heights: Vec<u8> = (0..p.planes)
+            .map(|k| super::height_of(k, p.planes))
+            .collect();
         self.bands.par_iter_mut().zip(parts).for_each(|(b, o)| {
             for y in 0..b.y1 - b.y0 {
                 let (row, state) = (y * w..(y + 1) * w, y * wp..y * wp + w);
@@ -525,7 +546,8 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                     let plane = 0xFFFF - L::key_inv(k) as u32;
                     let iqm = L::key_iqm(k);
                     let sum = L::sum_u64(sum);
-                    let f = finalize_pixel(p, plane, iqm, un(l), un(r), sum as u32, (sum >> 32) as u32);
+                    let f =
+                        finalize_pixel(p, plane, iqm, un(l), un(r), sum as u32, (sum >> 32) as u32);
                     let i = row.start + x;
                     o.index[i] = plane as u16;
                     o.height[i] = heights[plane as usize % heights.len()];
@@ -591,8 +613,22 @@ impl<P> OutputsMut<'_, P> {
         let (e0, e1) = self.confidence.split_at_mut(m);
         let (f0, f1) = self.aif.split_at_mut(m);
         (
-            OutputsMut { index: a0, height: b0, peak: c0, depth: d0, confidence: e0, aif: f0 },
-            OutputsMut { index: a1, height: b1, peak: c1, depth: d1, confidence: e1, aif: f1 },
+            OutputsMut {
+                index: a0,
+                height: b0,
+                peak: c0,
+                depth: d0,
+                confidence: e0,
+                aif: f0,
+            },
+            OutputsMut {
+                index: a1,
+                height: b1,
+                peak: c1,
+                depth: d1,
+                confidence: e1,
+                aif: f1,
+            },
         )
     }
 }
@@ -693,7 +729,13 @@ fn pick<L: Lane>(m: L, a: L, b: L) -> L {
 /// beside the best plane (`left` at k*−1, `right` at k*+1) when frames arrive
 /// in plane order, and the running focus sum for the confidence.
 #[inline(always)]
-fn select_block<L: Lane, P: Pix>(iqm: &[L; BLOCK], src: &[P; BLOCK], st: StateBlock<'_, L, P>, inv: u16, nb: Neighbour) {
+fn select_block<L: Lane, P: Pix>(
+    iqm: &[L; BLOCK],
+    src: &[P; BLOCK],
+    st: StateBlock<'_, L, P>,
+    inv: u16,
+    nb: Neighbour,
+) {
     let (ones, zero) = (L::UNKNOWN, L::default());
     // The best plane before this frame was the previous frame's (k ∓ 1).
     let was_best = match nb {
@@ -761,7 +803,10 @@ fn simd_level() -> Simd {
     {
         let forced = std::env::var("ALLFOCUS_SIMD").ok();
         let allow = |level: &str| forced.as_deref().is_none_or(|f| f == level);
-        if allow("avx512") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512f") {
+        if allow("avx512")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512f")
+        {
             return Simd::Avx512;
         }
         if allow("avx2") && std::is_x86_feature_detected!("avx2") {
@@ -804,10 +849,10 @@ impl CpuStacker {
     }
 }
 
-fn copy_gray<T: Copy>(data: &[T], w: usize) -> impl Fn(&mut [T], &mut [u32], usize) + Sync + '_
-where
-    T: Sync,
-{
+fn copy_gray<T: Copy + Sync>(
+    data: &[T],
+    w: usize,
+) -> impl Fn(&mut [T], &mut [u32], usize) + Sync + '_ {
     move |row, _, y| row.copy_from_slice(&data[y * w..(y + 1) * w])
 }
 
@@ -825,7 +870,9 @@ impl SweepEngine for CpuStacker {
     fn push(&mut self, frame: FrameView<'_>, plane: u32, nb: Neighbour) -> Result<()> {
         let w = self.config.width as usize;
         match (&mut self.inner, frame.pixels()) {
-            (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => e.push_with(plane, nb, copy_gray(s, w)),
+            (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => {
+                e.push_with(plane, nb, copy_gray(s, w))
+            }
             (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => e.push_with(plane, nb, copy_gray(s, w)),
             (Inner::Gray16(e), PixelSlice::Gray16(s)) => e.push_with(plane, nb, copy_gray(s, w)),
             (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => e.push_with(plane, nb, copy_rgb(s, w)),
@@ -878,7 +925,11 @@ impl SweepEngine for CpuStacker {
 }
 
 /// Finishes `e` into `out`, reusing `out`'s buffers.
-fn finish_engine<L: Lane, S: Sample, P: Pix>(e: &mut Engine<L, S, P>, p: &SweepParams, out: &mut StackResult) -> Result<()> {
+fn finish_engine<L: Lane, S: Sample, P: Pix>(
+    e: &mut Engine<L, S, P>,
+    p: &SweepParams,
+    out: &mut StackResult,
+) -> Result<()> {
     let mut o = Outputs {
         index: std::mem::take(&mut out.index),
         height: std::mem::take(&mut out.height_map),

@@ -189,7 +189,11 @@ pub fn peak_offset(left: u32, centre: u32, right: u32) -> f32 {
     let gaussian = left > 0 && centre > 0 && right > 0;
     let (ll, lc, lr) = (fast_ln(l), fast_ln(c), fast_ln(r));
     let num = if gaussian { ll - lr } else { l - r };
-    let den = if gaussian { 2.0 * (ll - 2.0 * lc + lr) } else { 2.0 * (l - 2.0 * c + r) };
+    let den = if gaussian {
+        2.0 * (ll - 2.0 * lc + lr)
+    } else {
+        2.0 * (l - 2.0 * c + r)
+    };
     let offset = num / den;
     if den < 0.0 {
         offset.clamp(-0.5, 0.5)
@@ -353,7 +357,11 @@ impl Stacker {
         ))
     }
 
-    fn from_engine(config: StackConfig, engine: Box<dyn SweepEngine>, choice: BackendChoice) -> Self {
+    fn from_engine(
+        config: StackConfig,
+        engine: Box<dyn SweepEngine>,
+        choice: BackendChoice,
+    ) -> Self {
         Stacker {
             engine,
             choice,

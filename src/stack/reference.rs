@@ -4,8 +4,8 @@
 
 use super::{finalize_pixel, StackConfig, StackResult};
 use crate::error::{Error, Result};
-use crate::frame::{Frame, FrameView, Pixels, PixelSlice};
 use crate::focus::iqm_map_reference;
+use crate::frame::{Frame, FrameView, PixelSlice, Pixels};
 
 /// Stacks `frames[k]` = the frame at plane k, all N planes present.
 pub fn stack_reference(config: &StackConfig, frames: &[FrameView<'_>]) -> Result<StackResult> {
@@ -48,10 +48,26 @@ pub fn stack_reference(config: &StackConfig, frames: &[FrameView<'_>]) -> Result
         // k* = the lowest plane whose IQM equals the maximum.
         let max = maps.iter().map(|m| m[i]).max().unwrap_or(0);
         let k = maps.iter().position(|m| m[i] == max).unwrap_or(0);
-        let left = if k > 0 { maps[k - 1][i] } else { super::UNKNOWN };
-        let right = if k + 1 < maps.len() { maps[k + 1][i] } else { super::UNKNOWN };
+        let left = if k > 0 {
+            maps[k - 1][i]
+        } else {
+            super::UNKNOWN
+        };
+        let right = if k + 1 < maps.len() {
+            maps[k + 1][i]
+        } else {
+            super::UNKNOWN
+        };
         let sum: u64 = maps.iter().map(|m| m[i] as u64).sum();
-        let f = finalize_pixel(&p, k as u32, max, left, right, sum as u32, (sum >> 32) as u32);
+        let f = finalize_pixel(
+            &p,
+            k as u32,
+            max,
+            left,
+            right,
+            sum as u32,
+            (sum >> 32) as u32,
+        );
         index[i] = k as u16;
         height_map[i] = f.height;
         peak[i] = max;

@@ -1,0 +1,106 @@
+//! The `allfocus` command's subcommands (binary only).
+
+/// `println!` that ignores a closed stdout (`allfocus … | head`) rather than
+/// panicking.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
+pub mod bench;
+pub mod demo;
+pub mod demo_cmd;
+pub mod info;
+pub mod stack;
+
+use std::io::IsTerminal;
+use std::time::{Duration, Instant};
+
+use allfocus::Backend;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// `--backend` of `stack` and `demo`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackendArg {
+    /// A hardware GPU when there is one, else the CPU.
+    Auto,
+    Cpu,
+    /// The wgpu adapter, software (lavapipe) or not.
+    Gpu,
+}
+
+impl From<BackendArg> for Backend {
+    fn from(b: BackendArg) -> Backend {
+        match b {
+            BackendArg::Auto => Backend::Auto,
+            BackendArg::Cpu => Backend::Cpu,
+            BackendArg::Gpu => Backend::Gpu,
+        }
+    }
+}
+
+/// `cpu` / `gpu` / `auto`, as in the JSON outputs.
+pub fn backend_name(b: Backend) -> &'static str {
+    match b {
+        Backend::Auto => "auto",
+        Backend::Cpu => "cpu",
+        Backend::Gpu => "gpu",
+    }
+}
+
+/// Joins the lines of a message into one (wgpu errors span several).
+pub fn one_line(s: &str) -> String {
+    s.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A progress bar on stderr that appears only when stderr is a terminal and
+/// the work has taken more than a second; cleared when dropped.
+pub struct Progress {
+    bar: Option<ProgressBar>,
+    start: Instant,
+    shown: bool,
+}
+
+impl Progress {
+    pub fn new(len: usize, what: &str) -> Self {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let bar = ProgressBar::with_draw_target(Some(len as u64), ProgressDrawTarget::hidden());
+            if let Ok(style) =
+                ProgressStyle::with_template("{msg} {bar:40} {pos}/{len} [{elapsed}, {eta} left]")
+            {
+                bar.set_style(style);
+            }
+            bar.set_message(what.to_string());
+            bar
+        });
+        Progress {
+            bar,
+            start: Instant::now(),
+            shown: false,
+        }
+    }
+
+    pub fn inc(&mut self) {
+        if let Some(bar) = &self.bar {
+            bar.inc(1);
+            if !self.shown && self.start.elapsed() > Duration::from_secs(1) {
+                bar.set_draw_target(ProgressDrawTarget::stderr());
+                self.shown = true;
+            }
+        }
+    }
+}
+
+impl Drop for Progress {
+    fn drop(&mut self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}

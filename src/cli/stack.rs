@@ -1,0 +1,376 @@
+//! `allfocus stack`: one sweep from image files, a directory or a multi-page
+//! TIFF, written as AIF, HEIGHT, plane index, depth, confidence and a JSON
+//! summary. All outputs are written under temporary names and renamed into
+//! place together at the end, so a failed run leaves none of them behind.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use allfocus::io::{self, FrameSource, Staged};
+use allfocus::{
+    Backend, Error, FocusParams, Frame, FrameView, PixelFormat, PixelSlice, StackConfig,
+    StackResult, Stacker,
+};
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::{backend_name, BackendArg, Progress};
+
+/// Output file names.
+pub const AIF_PNG: &str = "aif.png";
+/// The AIF of 16-bit input, kept at 16 bits.
+pub const AIF_TIF: &str = "aif.tif";
+pub const HEIGHT_PNG: &str = "height.png";
+pub const INDEX_PNG: &str = "index.png";
+pub const DEPTH_TIF: &str = "depth.tif";
+pub const CONFIDENCE_TIF: &str = "confidence.tif";
+pub const SUMMARY_JSON: &str = "summary.json";
+
+#[derive(Debug, clap::Args)]
+pub struct StackArgs {
+    /// Frames: image files (plane k = k-th file), one directory (its png, jpg,
+    /// jpeg, tif and tiff files in natural name order) or one multi-page TIFF.
+    #[arg(value_name = "INPUT")]
+    pub inputs: Vec<std::path::PathBuf>,
+    /// Output directory (created if missing).
+    #[arg(long, short, value_name = "DIR")]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    pub backend: BackendArg,
+    /// IQM dispersion radius r (paper A Eq. 1: 3×3 differences at r = 1).
+    #[arg(long, short = 'r', value_name = "R", default_value_t = 1)]
+    pub dispersion_radius: u32,
+    /// IQM area radius a (the paper's 5×5 area is a = 2).
+    #[arg(long, short = 'a', value_name = "A", default_value_t = 2)]
+    pub area_radius: u32,
+    /// SWING, the focal range of the sweep in µm [default: 1 µm per plane].
+    #[arg(long, value_name = "UM", allow_hyphen_values = true)]
+    pub swing: Option<f32>,
+    /// The first input is the top plane (k = N−1), as in a down-sweep.
+    #[arg(long)]
+    pub descending: bool,
+}
+
+/// How to stack, shared by `stack` and `demo`.
+#[derive(Debug, Clone, Copy)]
+pub struct StackOptions {
+    pub backend: Backend,
+    pub focus: FocusParams,
+    /// SWING in µm; `None` = 1 µm per plane.
+    pub swing_um: Option<f32>,
+    pub descending: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Parameters {
+    pub dispersion_radius: u32,
+    pub area_radius: u32,
+    pub swing_um: f32,
+    pub plane_um: f32,
+    pub descending: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Timings {
+    /// Choosing and initialising the backend (adapter probe, pipelines).
+    pub setup_s: f64,
+    pub decode_s: f64,
+    pub compute_s: f64,
+    pub encode_s: f64,
+    pub total_s: f64,
+}
+
+/// The content of `summary.json`.
+#[derive(Debug, Serialize)]
+pub struct Summary {
+    pub width: u32,
+    pub height: u32,
+    pub planes: usize,
+    pub format: PixelFormat,
+    /// `cpu` or `gpu`.
+    pub backend: &'static str,
+    /// The GPU adapter's name; null on the CPU.
+    pub adapter: Option<String>,
+    pub backend_reason: String,
+    pub parameters: Parameters,
+    pub timings: Timings,
+    /// The input files, in input order (one entry for a multi-page TIFF).
+    pub inputs: Vec<String>,
+    /// The files written, relative to the output directory.
+    pub outputs: Vec<String>,
+}
+
+/// What a successful run produced.
+pub struct Stacked {
+    pub result: StackResult,
+    pub summary: Summary,
+    /// The output files, in the output directory.
+    pub files: Vec<PathBuf>,
+}
+
+pub fn run(args: StackArgs) -> Result<()> {
+    if args.inputs.is_empty() {
+        bail!("no input given: pass image files, a directory or a multi-page TIFF");
+    }
+    let opts = StackOptions {
+        backend: args.backend.into(),
+        focus: FocusParams {
+            dispersion_radius: args.dispersion_radius,
+            area_radius: args.area_radius,
+        },
+        swing_um: args.swing,
+        descending: args.descending,
+    };
+    let done = stack_to_dir(&args.inputs, &args.out, &opts)?;
+    let s = &done.summary;
+    say!(
+        "stacked {} planes of {}x{} {} on {}{} ({})",
+        s.planes,
+        s.width,
+        s.height,
+        format_name(s.format),
+        s.backend,
+        s.adapter
+            .as_deref()
+            .map(|a| format!(" [{a}]"))
+            .unwrap_or_default(),
+        s.backend_reason
+    );
+    say!(
+        "time {:.3} s: setup {:.3} s, decode {:.3} s, compute {:.3} s, encode {:.3} s",
+        s.timings.total_s,
+        s.timings.setup_s,
+        s.timings.decode_s,
+        s.timings.compute_s,
+        s.timings.encode_s
+    );
+    for f in &done.files {
+        say!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
+pub fn format_name(f: PixelFormat) -> &'static str {
+    match f {
+        PixelFormat::Gray8 => "gray8",
+        PixelFormat::Gray16 => "gray16",
+        PixelFormat::Rgb8 => "rgb8",
+    }
+}
+
+/// Checks what can be checked before reading any frame.
+fn check_options(opts: &StackOptions, out: &Path) -> Result<()> {
+    if let Some(s) = opts.swing_um {
+        if !(s.is_finite() && s > 0.0) {
+            bail!("--swing must be a positive number of µm, got {s}");
+        }
+    }
+    // Radius ranges; the overflow check for the real format comes later.
+    opts.focus.validate(PixelFormat::Gray8)?;
+    if out.exists() && !out.is_dir() {
+        bail!("--out {}: exists and is not a directory", out.display());
+    }
+    Ok(())
+}
+
+/// Adds the frame's name to errors that do not already carry a path.
+fn frame_error(e: Error, label: &str) -> anyhow::Error {
+    match e {
+        Error::Decode { .. } | Error::Unsupported { .. } | Error::Io { .. } => e.into(),
+        _ => anyhow::Error::new(e).context(label.to_string()),
+    }
+}
+
+/// Stacks `inputs` and writes every output into `out`.
+pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Result<Stacked> {
+    let start = Instant::now();
+    check_options(opts, out)?;
+    let mut source = FrameSource::open(inputs)?;
+    let n = source.len();
+    // Outputs beside the inputs would become frames of the next run.
+    if let Ok(o) = out.canonicalize() {
+        let beside = |p: &PathBuf| {
+            let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
+            dir.unwrap_or(Path::new(".")).canonicalize().ok() == Some(o.clone())
+        };
+        if source.inputs().iter().any(beside) {
+            bail!(
+                "--out {} holds input frames: choose another directory",
+                out.display()
+            );
+        }
+    }
+    let labels: Vec<String> = (0..n).map(|i| source.label(i)).collect();
+    let swing_um = opts.swing_um.unwrap_or(n as f32);
+    let plane_of = |i: usize| if opts.descending { n - 1 - i } else { i };
+
+    let mut decode = Duration::ZERO;
+    let mut compute = Duration::ZERO;
+    let mut progress = Progress::new(n, "stacking");
+    let mut next_frame = |label: &str, decode: &mut Duration| -> Result<Frame> {
+        let t = Instant::now();
+        let frame = match source.next() {
+            Some(f) => f.map_err(|e| frame_error(e, label))?,
+            None => bail!("{label}: frame missing from the input"),
+        };
+        *decode += t.elapsed();
+        Ok(frame)
+    };
+
+    let first = next_frame(&labels[0], &mut decode)?;
+    let t = Instant::now();
+    let config = StackConfig::new(first.width(), first.height(), first.format(), n)
+        .with_swing(swing_um)
+        .with_focus(opts.focus);
+    let mut stacker = Stacker::new(config, opts.backend)?;
+    let setup = t.elapsed();
+    let t = Instant::now();
+    let choice = stacker.backend().clone();
+    log::info!(
+        "backend: {}{} ({})",
+        backend_name(choice.backend),
+        choice
+            .adapter
+            .as_deref()
+            .map(|a| format!(" [{a}]"))
+            .unwrap_or_default(),
+        choice.reason
+    );
+    stacker
+        .push(&first, plane_of(0))
+        .map_err(|e| frame_error(e, &labels[0]))?;
+    drop(first);
+    compute += t.elapsed();
+    progress.inc();
+    for (i, label) in labels.iter().enumerate().skip(1) {
+        let frame = next_frame(label, &mut decode)?;
+        let t = Instant::now();
+        stacker
+            .push(&frame, plane_of(i))
+            .map_err(|e| frame_error(e, label))?;
+        compute += t.elapsed();
+        progress.inc();
+    }
+    let t = Instant::now();
+    let result = stacker.finish()?;
+    compute += t.elapsed();
+    drop(progress);
+
+    let t = Instant::now();
+    let created = !out.exists();
+    fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let written = (|| {
+        let mut staged = stage_outputs(out, &result)?;
+        let encode_s = t.elapsed().as_secs_f64();
+        let summary = Summary {
+            width: result.width,
+            height: result.height,
+            planes: n,
+            format: result.aif.format(),
+            backend: backend_name(choice.backend),
+            adapter: choice.adapter.clone(),
+            backend_reason: choice.reason.clone(),
+            parameters: Parameters {
+                dispersion_radius: opts.focus.dispersion_radius,
+                area_radius: opts.focus.area_radius,
+                swing_um,
+                plane_um: config.plane_um(),
+                descending: opts.descending,
+            },
+            timings: Timings {
+                setup_s: setup.as_secs_f64(),
+                decode_s: decode.as_secs_f64(),
+                compute_s: compute.as_secs_f64(),
+                encode_s,
+                total_s: start.elapsed().as_secs_f64(),
+            },
+            inputs: source
+                .inputs()
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect(),
+            outputs: staged
+                .iter()
+                .map(|s| file_name(s.path()))
+                .chain([SUMMARY_JSON.to_string()])
+                .collect(),
+        };
+        staged.push(stage_json(&out.join(SUMMARY_JSON), &summary)?);
+        let files = commit_all(staged)?;
+        Ok::<_, Error>((summary, files))
+    })();
+    match written {
+        Ok((summary, files)) => Ok(Stacked {
+            result,
+            summary,
+            files,
+        }),
+        Err(e) => {
+            if created {
+                let _ = fs::remove_dir(out);
+            }
+            Err(e.into())
+        }
+    }
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+/// Writes the five image outputs under temporary names, in parallel.
+fn stage_outputs(out: &Path, r: &StackResult) -> allfocus::Result<Vec<Staged>> {
+    let (w, h) = (r.width, r.height);
+    let height_map = FrameView::new(w, h, PixelSlice::Gray8(&r.height_map))?;
+    let index = FrameView::new(w, h, PixelSlice::Gray16(&r.index))?;
+    type Job<'a> = Box<dyn Fn() -> allfocus::Result<Staged> + Sync + 'a>;
+    let jobs: Vec<Job> = vec![
+        Box::new(|| {
+            if r.aif.format() == PixelFormat::Gray16 {
+                io::stage_tiff(out.join(AIF_TIF), &r.aif)
+            } else {
+                io::stage_png(out.join(AIF_PNG), &r.aif)
+            }
+        }),
+        Box::new(move || io::stage_png(out.join(HEIGHT_PNG), height_map)),
+        Box::new(move || io::stage_png(out.join(INDEX_PNG), index)),
+        Box::new(|| io::stage_tiff_f32(out.join(DEPTH_TIF), w, h, &r.depth_um)),
+        Box::new(|| io::stage_tiff_f32(out.join(CONFIDENCE_TIF), w, h, &r.confidence)),
+    ];
+    jobs.par_iter().map(|job| job()).collect()
+}
+
+fn stage_json(path: &Path, value: &impl Serialize) -> allfocus::Result<Staged> {
+    let mut bytes = serde_json::to_vec_pretty(value)
+        .map_err(|e| Error::InvalidParameter(format!("summary: {e}")))?;
+    bytes.push(b'\n');
+    io::stage(path, |w| {
+        w.write_all(&bytes).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    })
+}
+
+/// Renames every staged file into place; if one rename fails, the files
+/// already renamed are removed and the rest are dropped (their temps removed).
+fn commit_all(staged: Vec<Staged>) -> allfocus::Result<Vec<PathBuf>> {
+    let mut done = Vec::with_capacity(staged.len());
+    for s in staged {
+        match s.commit() {
+            Ok(p) => done.push(p),
+            Err(e) => {
+                for p in &done {
+                    let _ = fs::remove_file(p);
+                }
+                return Err(e);
+            }
+        }
+    }
+    Ok(done)
+}

@@ -1,0 +1,663 @@
+//! End-to-end tests of the `allfocus` binary: outputs, formats, error
+//! handling (one `error:` line, nothing written), bench and info.
+#![cfg(feature = "cli")]
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use allfocus::io::{read_image, read_tiff_f32, write_multipage_tiff, write_png};
+use allfocus::{Frame, PixelFormat, Pixels};
+use serde_json::Value;
+
+const W: u32 = 60;
+const H: u32 = 20;
+const N: usize = 5;
+/// Band b (x in [12b, 12b+12)) is sharpest in frame b.
+const BAND: u32 = W / N as u32;
+
+/// A private, valid XDG_RUNTIME_DIR so that Mesa stays quiet on stderr.
+fn runtime_dir() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            fs::set_permissions(dir.path(), fs::Permissions::from_mode(0o700)).unwrap();
+        }
+        dir
+    })
+    .path()
+}
+
+fn allfocus(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_allfocus"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", runtime_dir())
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap()
+}
+
+fn path_str(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn noise(x: u32, y: u32) -> i32 {
+    let h = (x.wrapping_mul(73856093) ^ y.wrapping_mul(19349663)).wrapping_mul(2654435761);
+    (h >> 24) as i32 - 128
+}
+
+/// Grey value of frame `k` at (x, y): the same noise everywhere, with ten
+/// times the contrast in band k, so every band has one clear best frame.
+fn value(k: usize, x: u32, y: u32, max: i32) -> i32 {
+    let amp = if (x / BAND) as usize == k { 100 } else { 10 };
+    let v = 128 + amp * noise(x, y) / 128;
+    v * max / 255
+}
+
+fn frame(k: usize, format: PixelFormat) -> Frame {
+    let coords = (0..H).flat_map(|y| (0..W).map(move |x| (x, y)));
+    match format {
+        PixelFormat::Gray8 => Frame::gray8(
+            W,
+            H,
+            coords.map(|(x, y)| value(k, x, y, 255) as u8).collect(),
+        ),
+        PixelFormat::Gray16 => Frame::gray16(
+            W,
+            H,
+            coords.map(|(x, y)| value(k, x, y, 65535) as u16).collect(),
+        ),
+        PixelFormat::Rgb8 => Frame::rgb8(
+            W,
+            H,
+            coords
+                .flat_map(|(x, y)| {
+                    let v = value(k, x, y, 255) as u8;
+                    [v, v / 2, 255 - v]
+                })
+                .collect(),
+        ),
+    }
+    .unwrap()
+}
+
+/// Writes the N frames as PNG files named so that only a natural sort gets
+/// them in order (s8, s9, s10, s11, s12).
+fn write_frames(dir: &Path, format: PixelFormat) -> Vec<PathBuf> {
+    fs::create_dir_all(dir).unwrap();
+    (0..N)
+        .map(|k| {
+            let p = dir.join(format!("s{}.png", k + 8));
+            write_png(&p, &frame(k, format)).unwrap();
+            p
+        })
+        .collect()
+}
+
+/// Pixels at least 3 px inside band b (IQM with r = 1, a = 2 reaches 3 px).
+fn interior(b: usize) -> impl Iterator<Item = usize> {
+    let x0 = b as u32 * BAND + 3;
+    let x1 = (b as u32 + 1) * BAND - 3;
+    (0..H).flat_map(move |y| (x0..x1).map(move |x| (y * W + x) as usize))
+}
+
+fn gray16(f: &Frame) -> &[u16] {
+    match f.pixels() {
+        Pixels::Gray16(v) => v,
+        other => panic!("expected 16-bit grey, got {other:?}"),
+    }
+}
+
+fn gray8(f: &Frame) -> &[u8] {
+    match f.pixels() {
+        Pixels::Gray8(v) => v,
+        other => panic!("expected 8-bit grey, got {other:?}"),
+    }
+}
+
+fn summary(out: &Path) -> Value {
+    serde_json::from_str(&fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+}
+
+/// Checks the six outputs; `plane_of(b)` is the plane band b must get.
+fn check_outputs(
+    out: &Path,
+    aif_name: &str,
+    format: PixelFormat,
+    plane_of: impl Fn(usize) -> usize,
+) {
+    let mut names: Vec<String> = fs::read_dir(out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    let mut want = vec![
+        aif_name,
+        "confidence.tif",
+        "depth.tif",
+        "height.png",
+        "index.png",
+        "summary.json",
+    ];
+    want.sort();
+    assert_eq!(names, want, "exactly the six outputs, no temp files");
+
+    let aif = read_image(out.join(aif_name)).unwrap();
+    assert_eq!((aif.width(), aif.height(), aif.format()), (W, H, format));
+    let index = read_image(out.join("index.png")).unwrap();
+    assert_eq!((index.width(), index.height()), (W, H));
+    let height = read_image(out.join("height.png")).unwrap();
+    assert_eq!((height.width(), height.height()), (W, H));
+    let (dw, dh, depth) = read_tiff_f32(out.join("depth.tif")).unwrap();
+    assert_eq!((dw, dh), (W, H));
+    let (cw, ch, confidence) = read_tiff_f32(out.join("confidence.tif")).unwrap();
+    assert_eq!((cw, ch), (W, H));
+    assert!(confidence.iter().all(|c| (0.0..1.0).contains(c)));
+
+    let s = summary(out);
+    let swing = s["parameters"]["swing_um"].as_f64().unwrap() as f32;
+    let d = swing / N as f32;
+    for b in 0..N {
+        let k = plane_of(b);
+        let source = frame(b, format);
+        for i in interior(b) {
+            assert_eq!(gray16(&index)[i] as usize, k, "index, band {b}, pixel {i}");
+            assert_eq!(gray8(&height)[i] as usize, 256 * k / N, "HEIGHT, band {b}");
+            assert!(
+                (depth[i] - k as f32 * d).abs() < 1e-3 * swing,
+                "depth {} at band {b}",
+                depth[i]
+            );
+            let c = format.channels();
+            assert_eq!(
+                pixel(&aif, i, c),
+                pixel(&source, i, c),
+                "AIF takes band {b} from its sharp frame"
+            );
+        }
+    }
+}
+
+fn pixel(f: &Frame, i: usize, c: usize) -> Vec<u32> {
+    match f.pixels() {
+        Pixels::Gray8(v) | Pixels::Rgb8(v) => {
+            v[i * c..(i + 1) * c].iter().map(|&x| x as u32).collect()
+        }
+        Pixels::Gray16(v) => vec![v[i] as u32],
+    }
+}
+
+#[test]
+fn stack_directory_writes_all_outputs_and_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_frames(&tmp.path().join("frames"), PixelFormat::Gray8);
+    let out = tmp.path().join("out/nested");
+    let o = allfocus(&[
+        "stack",
+        path_str(&tmp.path().join("frames")),
+        "--out",
+        path_str(&out),
+        "--backend",
+        "cpu",
+        "--swing",
+        "20",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_outputs(&out, "aif.png", PixelFormat::Gray8, |b| b);
+
+    let s = summary(&out);
+    assert_eq!(s["width"], W);
+    assert_eq!(s["height"], H);
+    assert_eq!(s["planes"], N);
+    assert_eq!(s["format"], "gray8");
+    assert_eq!(s["backend"], "cpu");
+    assert!(s["adapter"].is_null());
+    assert_eq!(s["backend_reason"], "requested");
+    let p = &s["parameters"];
+    assert_eq!(p["dispersion_radius"], 1);
+    assert_eq!(p["area_radius"], 2);
+    assert_eq!(p["swing_um"], 20.0);
+    assert_eq!(p["plane_um"], 4.0);
+    assert_eq!(p["descending"], false);
+    for t in ["setup_s", "decode_s", "compute_s", "encode_s", "total_s"] {
+        assert!(s["timings"][t].as_f64().unwrap() >= 0.0, "{t}");
+    }
+    let inputs: Vec<&str> = s["inputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert_eq!(inputs.len(), N);
+    for (k, input) in inputs.iter().enumerate() {
+        assert!(
+            input.ends_with(&format!("s{}.png", k + 8)),
+            "natural order: {inputs:?}"
+        );
+    }
+}
+
+#[test]
+fn descending_reverses_the_plane_index() {
+    let tmp = tempfile::tempdir().unwrap();
+    let files = write_frames(&tmp.path().join("frames"), PixelFormat::Gray8);
+    let out = tmp.path().join("out");
+    let mut args = vec![
+        "stack",
+        "--out",
+        path_str(&out),
+        "--backend",
+        "cpu",
+        "--descending",
+    ];
+    args.extend(files.iter().map(|p| path_str(p)));
+    let o = allfocus(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_outputs(&out, "aif.png", PixelFormat::Gray8, |b| N - 1 - b);
+    let s = summary(&out);
+    assert_eq!(s["parameters"]["descending"], true);
+    assert_eq!(
+        s["parameters"]["swing_um"], N as f64,
+        "default SWING: 1 µm per plane"
+    );
+}
+
+#[test]
+fn multipage_tiff_16_bit_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames: Vec<Frame> = (0..N).map(|k| frame(k, PixelFormat::Gray16)).collect();
+    let stack = tmp.path().join("stack.tif");
+    write_multipage_tiff(&stack, frames.iter().map(|f| f.view())).unwrap();
+    let out = tmp.path().join("out");
+    let o = allfocus(&[
+        "stack",
+        path_str(&stack),
+        "--out",
+        path_str(&out),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_outputs(&out, "aif.tif", PixelFormat::Gray16, |b| b);
+    let s = summary(&out);
+    assert_eq!(s["format"], "gray16");
+    assert_eq!(s["planes"], N);
+    assert_eq!(s["inputs"].as_array().unwrap().len(), 1);
+}
+
+#[test]
+fn rgba_png_input_gives_rgb_aif() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("frames");
+    fs::create_dir(&dir).unwrap();
+    for k in 0..N {
+        let Pixels::Rgb8(rgb) = frame(k, PixelFormat::Rgb8).into_pixels() else {
+            unreachable!()
+        };
+        let rgba: Vec<u8> = rgb
+            .chunks(3)
+            .flat_map(|p| [p[0], p[1], p[2], 200])
+            .collect();
+        image::RgbaImage::from_raw(W, H, rgba)
+            .unwrap()
+            .save(dir.join(format!("f{k}.png")))
+            .unwrap();
+    }
+    let out = tmp.path().join("out");
+    let o = allfocus(&[
+        "stack",
+        path_str(&dir),
+        "--out",
+        path_str(&out),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_outputs(&out, "aif.png", PixelFormat::Rgb8, |b| b);
+    assert_eq!(summary(&out)["format"], "rgb8");
+}
+
+/// Runs a failing command; checks one `error:` line and no outputs.
+fn assert_fails(case: &str, args: &[&str], out: &Path) {
+    let o = allfocus(args);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{case}: should fail");
+    let lines: Vec<&str> = stderr.lines().collect();
+    assert_eq!(lines.len(), 1, "{case}: one line on stderr, got {stderr:?}");
+    assert!(lines[0].starts_with("error: "), "{case}: {stderr:?}");
+    assert!(
+        lines[0].len() > "error: ".len() + 10,
+        "{case}: say something: {stderr:?}"
+    );
+    let left: Vec<_> = fs::read_dir(out)
+        .map(|d| d.map(|e| e.unwrap().path()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{case}: left {left:?}");
+}
+
+#[test]
+fn bad_inputs_fail_cleanly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let good = write_frames(&t.join("good"), PixelFormat::Gray8);
+    let good: Vec<&str> = good.iter().map(|p| path_str(p)).collect();
+    let out_buf = t.join("out");
+    let out = path_str(&out_buf);
+
+    // Mismatched sizes and formats.
+    let small = t.join("small.png");
+    write_png(
+        &small,
+        &Frame::gray8(W - 1, H, vec![7; ((W - 1) * H) as usize]).unwrap(),
+    )
+    .unwrap();
+    let rgb = t.join("rgb.png");
+    write_png(&rgb, &frame(0, PixelFormat::Rgb8)).unwrap();
+    // No frames.
+    let empty = t.join("empty");
+    fs::create_dir(&empty).unwrap();
+    let no_images = t.join("no_images");
+    fs::create_dir(&no_images).unwrap();
+    fs::write(no_images.join("notes.txt"), "not an image").unwrap();
+    // Corrupt files.
+    let bytes = fs::read(good[0]).unwrap();
+    let truncated = t.join("truncated.png");
+    fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let garbage = t.join("garbage.png");
+    fs::write(&garbage, b"\x89PNG\r\n\x1a\n this is not a png").unwrap();
+    let text = t.join("text.png");
+    fs::write(&text, "hello").unwrap();
+    // A zero-sized frame (a hand-made TIFF page header of 0x4).
+    let zero = t.join("zero.tif");
+    fs::write(&zero, zero_width_tiff()).unwrap();
+    // --out naming a file.
+    let file_out = t.join("file_out");
+    fs::write(&file_out, "x").unwrap();
+    let missing = t.join("missing.png");
+
+    let with = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = vec![
+            "stack".into(),
+            "--out".into(),
+            out.into(),
+            "--backend".into(),
+            "cpu".into(),
+        ];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let cases: Vec<(&str, Vec<String>)> = vec![
+        (
+            "mismatched sizes",
+            with(&[good[0], good[1], path_str(&small)]),
+        ),
+        ("mismatched formats", with(&[good[0], path_str(&rgb)])),
+        ("empty directory", with(&[path_str(&empty)])),
+        ("directory without images", with(&[path_str(&no_images)])),
+        ("truncated PNG", with(&[good[0], path_str(&truncated)])),
+        ("corrupt PNG", with(&[path_str(&garbage), good[1]])),
+        ("text named .png", with(&[good[0], path_str(&text)])),
+        ("zero-sized frame", with(&[path_str(&zero)])),
+        ("unreadable path", with(&[good[0], path_str(&missing)])),
+        ("missing directory", with(&[path_str(&t.join("nope"))])),
+        ("no input", with(&[])),
+        ("r = 0", with(&[good[0], "--dispersion-radius", "0"])),
+        ("r too big", with(&[good[0], "-r", "9"])),
+        ("a too big", with(&[good[0], "--area-radius", "17"])),
+        ("r negative", with(&[good[0], "-r", "-1"])),
+        ("swing 0", with(&[good[0], "--swing", "0"])),
+        ("swing -1", with(&[good[0], "--swing", "-1"])),
+        ("swing NaN", with(&[good[0], "--swing", "NaN"])),
+        ("swing not a number", with(&[good[0], "--swing", "far"])),
+        ("unknown backend", with(&[good[0], "--backend", "tpu"])),
+        ("unknown flag", with(&[good[0], "--frobnicate"])),
+        (
+            "--out is a file",
+            vec![
+                "stack".into(),
+                good[0].into(),
+                "--out".into(),
+                path_str(&file_out).into(),
+            ],
+        ),
+        ("missing --out", vec!["stack".into(), good[0].into()]),
+        (
+            "--out holds the inputs",
+            vec![
+                "stack".into(),
+                good[0].into(),
+                "--out".into(),
+                path_str(&t.join("good")).into(),
+            ],
+        ),
+    ];
+    for (case, args) in &cases {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        assert_fails(case, &args, &out_buf);
+    }
+    assert_eq!(
+        fs::read_dir(t.join("good")).unwrap().count(),
+        N,
+        "inputs untouched"
+    );
+}
+
+/// A TIFF whose one page claims to be 0x4 pixels.
+fn zero_width_tiff() -> Vec<u8> {
+    let entries: [(u16, u16, u32); 8] = [
+        (256, 3, 0),
+        (257, 3, 4),
+        (258, 3, 8),
+        (259, 3, 1),
+        (262, 3, 1),
+        (273, 4, 8),
+        (278, 3, 4),
+        (279, 4, 0),
+    ];
+    let mut b = b"II*\0\x08\0\0\0".to_vec();
+    b.extend((entries.len() as u16).to_le_bytes());
+    for (tag, ty, value) in entries {
+        b.extend(tag.to_le_bytes());
+        b.extend(ty.to_le_bytes());
+        b.extend(1u32.to_le_bytes());
+        b.extend(value.to_le_bytes());
+    }
+    b.extend(0u32.to_le_bytes());
+    b
+}
+
+#[test]
+fn failure_keeps_earlier_outputs_untouched() {
+    let tmp = tempfile::tempdir().unwrap();
+    let files = write_frames(&tmp.path().join("frames"), PixelFormat::Gray8);
+    let out = tmp.path().join("out");
+    let ok = allfocus(&[
+        "stack",
+        path_str(&tmp.path().join("frames")),
+        "--out",
+        path_str(&out),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(ok.status.success());
+    let before = fs::read(out.join("index.png")).unwrap();
+    let bad = tmp.path().join("bad.png");
+    fs::write(&bad, "nope").unwrap();
+    let o = allfocus(&[
+        "stack",
+        path_str(&files[0]),
+        path_str(&bad),
+        "--out",
+        path_str(&out),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(!o.status.success());
+    assert_eq!(fs::read(out.join("index.png")).unwrap(), before);
+    assert_eq!(fs::read_dir(&out).unwrap().count(), 6, "no temp files left");
+}
+
+#[test]
+fn gpu_backend_matches_cpu_when_required() {
+    // Only where CI promises a (software) GPU; elsewhere the GPU may be absent.
+    if std::env::var("ALLFOCUS_REQUIRE_GPU").as_deref() != Ok("1") {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    write_frames(&tmp.path().join("frames"), PixelFormat::Gray8);
+    let frames = tmp.path().join("frames");
+    for backend in ["cpu", "gpu"] {
+        let out = tmp.path().join(backend);
+        let o = allfocus(&[
+            "stack",
+            path_str(&frames),
+            "--out",
+            path_str(&out),
+            "--backend",
+            backend,
+        ]);
+        assert!(
+            o.status.success(),
+            "{backend}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let s = summary(&tmp.path().join("gpu"));
+    assert_eq!(s["backend"], "gpu");
+    assert!(s["adapter"].is_string());
+    for f in ["index.png", "height.png", "aif.png"] {
+        assert_eq!(
+            read_image(tmp.path().join("cpu").join(f)).unwrap(),
+            read_image(tmp.path().join("gpu").join(f)).unwrap(),
+            "{f}: GPU and CPU agree exactly"
+        );
+    }
+}
+
+#[test]
+fn bench_json_shape() {
+    let o = allfocus(&[
+        "bench",
+        "--json",
+        "--size",
+        "64",
+        "--planes",
+        "4",
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8(o.stdout).unwrap();
+    assert_eq!(
+        stdout.trim().lines().count(),
+        1,
+        "one JSON object: {stdout}"
+    );
+    let v: Value = serde_json::from_str(&stdout).unwrap();
+    let results = v["results"].as_array().unwrap();
+    assert_eq!(results.len(), 1);
+    let r = &results[0];
+    assert_eq!(r["backend"], "cpu");
+    assert!(r["adapter"].is_null());
+    assert_eq!(
+        (
+            r["width"].as_u64(),
+            r["height"].as_u64(),
+            r["planes"].as_u64()
+        ),
+        (Some(64), Some(64), Some(4))
+    );
+    let fps = r["frames_per_s"].as_f64().unwrap();
+    let ns = r["ns_per_pixel"].as_f64().unwrap();
+    assert!(fps > 0.0 && ns > 0.0);
+    // ns_per_pixel = sweep time / (W·H·N), frames_per_s = N / sweep time.
+    let sweep = 4.0 / fps;
+    assert!((ns - sweep * 1e9 / (64.0 * 64.0 * 4.0)).abs() < 1e-6 * ns);
+}
+
+#[test]
+fn bench_gpu_never_fails_the_bench() {
+    let o = allfocus(&[
+        "bench",
+        "--json",
+        "--size",
+        "32",
+        "--planes",
+        "3",
+        "--backend",
+        "all",
+        "--format",
+        "rgb8",
+        "--min-time",
+        "0.1",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let results = v["results"].as_array().unwrap();
+    assert_eq!(results.len(), 2);
+    assert_eq!(results[0]["backend"], "cpu");
+    assert_eq!(results[1]["backend"], "gpu");
+    assert!(results[1]["frames_per_s"].is_number() || results[1]["error"].is_string());
+}
+
+#[test]
+fn info_runs() {
+    let o = allfocus(&["info"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("auto picks"));
+    let o = allfocus(&["info", "--json"]);
+    assert!(o.status.success());
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let adapters = v["adapters"].as_array().unwrap();
+    assert!(v["auto"]["reason"].is_string());
+    assert!(["cpu", "gpu"].contains(&v["auto"]["backend"].as_str().unwrap()));
+    if std::env::var("ALLFOCUS_REQUIRE_GPU").as_deref() == Ok("1") {
+        assert!(!adapters.is_empty(), "CI requires a GPU adapter");
+    }
+}
+
+#[test]
+fn demo_writes_frames_results_and_colour_depth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let o = allfocus(&["demo", "--out", path_str(&out), "--backend", "cpu"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for k in [0, 59] {
+        assert!(out.join(format!("frames/plane_{k:03}.png")).is_file());
+    }
+    assert_eq!(fs::read_dir(out.join("frames")).unwrap().count(), 60);
+    for f in [
+        "aif.png",
+        "height.png",
+        "index.png",
+        "depth.tif",
+        "confidence.tif",
+        "summary.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let color = read_image(out.join("depth_color.png")).unwrap();
+    assert_eq!(color.format(), PixelFormat::Rgb8);
+    let s = summary(&out);
+    assert_eq!(s["planes"], 60);
+    assert_eq!(s["parameters"]["swing_um"], 80.0);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("depth vs ground truth"));
+}
+
+#[test]
+fn help_and_version_succeed() {
+    for args in [
+        &["--help"][..],
+        &["--version"],
+        &["stack", "--help"],
+        &["bench", "--help"],
+    ] {
+        let o = allfocus(args);
+        assert!(o.status.success(), "{args:?}");
+        assert!(!o.stdout.is_empty());
+    }
+}
