@@ -67,7 +67,7 @@ fn bench(c: &mut Criterion) {
                 Ok(mut g) => {
                     group.bench_with_input(BenchmarkId::new("gpu", size), &frames, |b, f| {
                         b.iter(|| sweep(&mut g, f))
-                    })
+                    });
                 }
                 Err(e) => eprintln!("SKIP gpu {size}: {e}"),
             };
