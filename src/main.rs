@@ -28,12 +28,18 @@ struct Cli {
 enum Command {
     /// Stack one sweep into aif, height, index, depth, confidence and summary.json.
     Stack(cli::stack::StackArgs),
+    /// Stack many sweeps (sub-folders, multi-page TIFFs or a manifest) in parallel; resumable, shardable.
+    Batch(cli::batch::BatchArgs),
     /// Measure steady-state sweep throughput per backend on synthetic frames.
     Bench(cli::bench::BenchArgs),
     /// List the adapters wgpu sees and which one `--backend auto` picks.
     Info(cli::info::InfoArgs),
     /// Render a synthetic sweep, stack it and write everything to a folder.
     Demo(cli::demo_cmd::DemoArgs),
+    /// Render a simulated focal stack with its ground truth.
+    Simulate(cli::simulate::SimulateArgs),
+    /// Score a stack result against a simulated stack's ground truth.
+    Eval(cli::eval::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -54,9 +60,12 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Command::Stack(args) => cli::stack::run(args),
+        Command::Batch(args) => cli::batch::run(args),
         Command::Bench(args) => cli::bench::run(args),
         Command::Info(args) => cli::info::run(args),
         Command::Demo(args) => cli::demo_cmd::run(args),
+        Command::Simulate(args) => cli::simulate::run(args),
+        Command::Eval(args) => cli::eval::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -627,9 +627,11 @@ fn demo_writes_frames_results_and_colour_depth() {
     let o = allfocus(&["demo", "--out", path_str(&out), "--backend", "cpu"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for k in [0, 59] {
-        assert!(out.join(format!("frames/plane_{k:03}.png")).is_file());
+        assert!(out.join(format!("frames/frame_{k:03}.png")).is_file());
     }
-    assert_eq!(fs::read_dir(out.join("frames")).unwrap().count(), 60);
+    for f in ["truth.json", "truth_aif.png", "truth_depth.tif"] {
+        assert!(out.join("frames").join(f).is_file(), "{f}");
+    }
     for f in [
         "aif.png",
         "height.png",
@@ -642,10 +644,16 @@ fn demo_writes_frames_results_and_colour_depth() {
     }
     let color = read_image(out.join("depth_color.png")).unwrap();
     assert_eq!(color.format(), PixelFormat::Rgb8);
+    let side = read_image(out.join("side_by_side.png")).unwrap();
+    assert_eq!(
+        (side.width(), side.height()),
+        (3 * color.width(), color.height())
+    );
     let s = summary(&out);
     assert_eq!(s["planes"], 60);
     assert_eq!(s["parameters"]["swing_um"], 80.0);
-    assert!(String::from_utf8_lossy(&o.stdout).contains("depth vs ground truth"));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("PSNR") && text.contains("RMSE"), "{text}");
 }
 
 #[test]
@@ -655,9 +663,81 @@ fn help_and_version_succeed() {
         &["--version"],
         &["stack", "--help"],
         &["bench", "--help"],
+        &["simulate", "--help"],
+        &["eval", "--help"],
     ] {
         let o = allfocus(args);
         assert!(o.status.success(), "{args:?}");
         assert!(!o.stdout.is_empty());
     }
+}
+
+#[test]
+fn simulate_then_stack_then_eval() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (sim, res) = (tmp.path().join("sim"), tmp.path().join("res"));
+    let o = allfocus(&[
+        "simulate",
+        "--scene",
+        "surface",
+        "--size",
+        "96x64",
+        "--frame",
+        "1",
+        "--swing",
+        "30",
+        "--direction",
+        "down",
+        "--seed",
+        "5",
+        "--out",
+        path_str(&sim),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let truth: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(sim.join("truth.json")).unwrap()).unwrap();
+    for key in [
+        "um_per_px",
+        "swing_um",
+        "planes",
+        "plane_z_um",
+        "fingers",
+        "pipette",
+        "spheres",
+    ] {
+        assert!(truth.get(key).is_some(), "truth.json lacks {key}");
+    }
+    assert_eq!(truth["plane_z_um"].as_array().unwrap().len(), 30);
+    // A simulate folder stacks as it is: its frames only, in its direction, over its SWING.
+    let o = allfocus(&[
+        "stack",
+        path_str(&sim),
+        "--out",
+        path_str(&res),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&res)["parameters"]["swing_um"], 30.0);
+    let o = allfocus(&[
+        "eval",
+        "--truth",
+        path_str(&sim),
+        "--result",
+        path_str(&res),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // A down-sweep stacked upside down would be off by most of the SWING.
+    assert!(
+        report["depth"]["rmse_um"].as_f64().unwrap() < 3.0,
+        "{report}"
+    );
+    assert!(
+        report["aif"]["psnr_db"].as_f64().unwrap() > 25.0,
+        "{report}"
+    );
+    let o = allfocus(&["simulate", "--scene", "nope", "--out", path_str(&sim)]);
+    assert!(!o.status.success());
 }

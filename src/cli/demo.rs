@@ -65,11 +65,6 @@ impl Scene {
         }
     }
 
-    /// The true surface height above plane 0 of every pixel, µm.
-    pub fn truth_um(&self) -> &[f32] {
-        &self.truth_um
-    }
-
     /// The frame taken at focal plane `k`.
     pub fn render(&self, k: usize, format: PixelFormat) -> allfocus::Result<Frame> {
         let z = k as f32 * self.swing_um / self.planes as f32;

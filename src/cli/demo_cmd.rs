@@ -1,24 +1,19 @@
-//! `allfocus demo`: renders a synthetic focal sweep ([`super::demo::Scene`]),
-//! writes its frames as PNG files, stacks them from disk exactly as
-//! `allfocus stack` does, and adds a colour picture of the depth map.
+//! `allfocus demo`: the README's main command. Renders the simulated micro-hand
+//! scene of paper B (two micro-fingers and a 55 µm microsphere, SWING 80 µm,
+//! FRAME 2: 60 planes 1.33 µm apart), writes its frames and ground truth,
+//! stacks the frames from disk exactly as `allfocus stack` does, and writes a
+//! colourised depth image, a side-by-side picture and the accuracy figures.
 
-use std::fs;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use allfocus::{io, FocusParams, PixelFormat};
+use allfocus::eval::evaluate;
+use allfocus::sim::{self, Scene, SimConfig};
+use allfocus::{io, FocusParams, Frame, Pixels};
 use anyhow::{Context, Result};
-use rayon::prelude::*;
 
-use super::demo::Scene;
-use super::stack::{format_name, stack_to_dir, StackOptions};
+use super::stack::{format_name, simulated_stack, stack_to_dir, StackOptions};
 use super::BackendArg;
-
-const WIDTH: u32 = 512;
-const HEIGHT: u32 = 384;
-const PLANES: usize = 60;
-const SWING_UM: f32 = 80.0;
-const SEED: u64 = 2024;
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
@@ -27,86 +22,111 @@ pub struct DemoArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
     pub backend: BackendArg,
+    /// Seed of the simulated scene.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
 }
 
 pub fn run(args: DemoArgs) -> Result<()> {
     let out = &args.out;
-    let frames_dir = out.join("frames");
-    fs::create_dir_all(&frames_dir)
-        .with_context(|| format!("cannot create {}", frames_dir.display()))?;
-
+    let sim_dir = out.join("frames");
+    let cfg = SimConfig {
+        scene: Scene::Microhand,
+        seed: args.seed,
+        width: 640,
+        height: 480,
+        swing_um: 80.0,
+        frame: 2,
+        sphere_diameter_um: Some(55.0),
+        ..SimConfig::default()
+    };
     let t = Instant::now();
-    let scene = Scene::new(WIDTH, HEIGHT, PLANES, SWING_UM, SEED);
-    let files: Vec<PathBuf> = (0..PLANES)
-        .map(|k| frames_dir.join(format!("plane_{k:03}.png")))
-        .collect();
-    files
-        .par_iter()
-        .enumerate()
-        .try_for_each(|(k, path)| io::write_png(path, &scene.render(k, PixelFormat::Rgb8)?))?;
+    let stack = sim::render(&cfg)?;
+    sim::write_stack(&stack, &sim_dir)?;
     let render_s = t.elapsed().as_secs_f64();
 
+    let (frames, truth) = simulated_stack(std::slice::from_ref(&sim_dir))?
+        .context("the simulated stack has no truth.json")?;
     let opts = StackOptions {
         backend: args.backend.into(),
         focus: FocusParams::default(),
-        swing_um: Some(SWING_UM),
-        descending: false,
+        swing_um: Some(truth.swing_um as f32),
+        descending: truth.direction == sim::Direction::Down,
     };
-    let done = stack_to_dir(&files, out, &opts)?;
+    let done = stack_to_dir(&frames, out, &opts)?;
     let r = &done.result;
+    let swing = truth.swing_um as f32;
     let color = io::colorize_depth(
         r.width,
         r.height,
         &r.depth_um,
         Some(&r.confidence),
-        (0.0, SWING_UM),
+        (0.0, swing),
     )?;
-    let color_path = out.join("depth_color.png");
-    io::write_png(&color_path, &color)?;
+    io::write_png(out.join("depth_color.png"), &color)?;
+    let raw = &stack.frames[stack.frames.len() / 2];
+    io::write_png(
+        out.join("side_by_side.png"),
+        &side_by_side(&[raw, &r.aif, &color])?,
+    )?;
+    let report = evaluate(&truth, r)?;
 
     let s = &done.summary;
-    let plane_um = SWING_UM / PLANES as f32;
-    let mut err: Vec<f32> = r
-        .depth_um
-        .iter()
-        .zip(scene.truth_um())
-        .map(|(d, t)| (d - t).abs())
-        .collect();
-    err.sort_by(f32::total_cmp);
-    let median = err[err.len() / 2];
-    let p90 = err[err.len() * 9 / 10];
-
     say!(
-        "allfocus demo: {PLANES} planes of {WIDTH}x{HEIGHT} {}, SWING {SWING_UM} µm ({plane_um:.3} µm per plane)",
-        format_name(s.format)
+        "allfocus demo: micro hand with a 55 µm sphere, {} planes of {}x{} {}, SWING {} µm ({:.3} µm per plane)",
+        s.planes,
+        s.width,
+        s.height,
+        format_name(s.format),
+        truth.swing_um,
+        truth.plane_um
     );
     say!(
-        "  rendered and wrote the frames in {render_s:.2} s: {}",
-        frames_dir.join("plane_000.png … plane_059.png").display()
+        "  simulated and wrote the frames in {render_s:.2} s: {}",
+        sim_dir.display()
     );
     say!(
-        "  stacked on {}{} ({}) in {:.2} s: setup {:.2} s, decode {:.2} s, compute {:.3} s ({:.0} frames/s), encode {:.2} s",
+        "  stacked on {}{} ({}) in {:.2} s: setup {:.2} s, decode {:.2} s, compute {:.3} s, encode {:.2} s",
         s.backend,
-        s.adapter
-            .as_deref()
-            .map(|a| format!(" [{a}]"))
-            .unwrap_or_default(),
+        s.adapter.as_deref().map(|a| format!(" [{a}]")).unwrap_or_default(),
         s.backend_reason,
         s.timings.total_s,
         s.timings.setup_s,
         s.timings.decode_s,
         s.timings.compute_s,
-        PLANES as f64 / s.timings.compute_s.max(1e-9),
         s.timings.encode_s
     );
+    super::eval::print_report(&report);
     say!(
-        "  depth vs ground truth: median |error| {median:.2} µm ({:.2} planes), 90th percentile {p90:.2} µm",
-        median / plane_um
-    );
-    say!(
-        "  results in {}: {}, depth_color.png",
+        "  results in {}: {}, depth_color.png, side_by_side.png (a raw frame | AIF | depth)",
         out.display(),
         s.outputs.join(", ")
     );
     Ok(())
+}
+
+/// The frames side by side as one RGB picture (grey frames are repeated into
+/// R, G and B; 16-bit frames keep their top 8 bits).
+fn side_by_side(frames: &[&Frame]) -> allfocus::Result<Frame> {
+    let h = frames.iter().map(|f| f.height()).max().unwrap_or(1);
+    let w: u32 = frames.iter().map(|f| f.width()).sum();
+    let mut rgb = vec![0u8; w as usize * h as usize * 3];
+    let mut x0 = 0usize;
+    for f in frames {
+        let fw = f.width() as usize;
+        for y in 0..f.height() as usize {
+            for x in 0..fw {
+                let i = y * fw + x;
+                let px = match f.pixels() {
+                    Pixels::Gray8(v) => [v[i]; 3],
+                    Pixels::Gray16(v) => [(v[i] >> 8) as u8; 3],
+                    Pixels::Rgb8(v) => [v[3 * i], v[3 * i + 1], v[3 * i + 2]],
+                };
+                let o = 3 * (y * w as usize + x0 + x);
+                rgb[o..o + 3].copy_from_slice(&px);
+            }
+        }
+        x0 += fw;
+    }
+    Frame::rgb8(w, h, rgb)
 }

@@ -9,10 +9,13 @@ macro_rules! say {
     }};
 }
 
+pub mod batch;
 pub mod bench;
 pub mod demo;
 pub mod demo_cmd;
+pub mod eval;
 pub mod info;
+pub mod simulate;
 pub mod stack;
 
 use std::io::IsTerminal;

@@ -38,6 +38,13 @@ pub struct StackArgs {
     /// Output directory (created if missing).
     #[arg(long, short, value_name = "DIR")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub flags: StackFlags,
+}
+
+/// The stacking options of `stack`, shared with `batch`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct StackFlags {
     #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
     pub backend: BackendArg,
     /// IQM dispersion radius r (paper A Eq. 1: 3×3 differences at r = 1).
@@ -52,6 +59,20 @@ pub struct StackArgs {
     /// The first input is the top plane (k = N−1), as in a down-sweep.
     #[arg(long)]
     pub descending: bool,
+}
+
+impl StackFlags {
+    pub fn options(&self) -> StackOptions {
+        StackOptions {
+            backend: self.backend.into(),
+            focus: FocusParams {
+                dispersion_radius: self.dispersion_radius,
+                area_radius: self.area_radius,
+            },
+            swing_um: self.swing,
+            descending: self.descending,
+        }
+    }
 }
 
 /// How to stack, shared by `stack` and `demo`.
@@ -115,16 +136,18 @@ pub fn run(args: StackArgs) -> Result<()> {
     if args.inputs.is_empty() {
         bail!("no input given: pass image files, a directory or a multi-page TIFF");
     }
-    let opts = StackOptions {
-        backend: args.backend.into(),
-        focus: FocusParams {
-            dispersion_radius: args.dispersion_radius,
-            area_radius: args.area_radius,
-        },
-        swing_um: args.swing,
-        descending: args.descending,
+    let mut opts = args.flags.options();
+    let inputs = match simulated_stack(&args.inputs)? {
+        Some((frames, truth)) => {
+            // A folder `allfocus simulate` wrote: its frames only, in the
+            // sweep's direction, over its SWING unless one was given.
+            opts.descending ^= truth.direction == allfocus::sim::Direction::Down;
+            opts.swing_um = opts.swing_um.or(Some(truth.swing_um as f32));
+            frames
+        }
+        None => args.inputs.clone(),
     };
-    let done = stack_to_dir(&args.inputs, &args.out, &opts)?;
+    let done = stack_to_dir(&inputs, &args.out, &opts)?;
     let s = &done.summary;
     say!(
         "stacked {} planes of {}x{} {} on {}{} ({})",
@@ -153,6 +176,22 @@ pub fn run(args: StackArgs) -> Result<()> {
     Ok(())
 }
 
+/// When `inputs` is one folder written by `allfocus simulate` (it holds a
+/// `truth.json`), its frame files and ground truth; the truth images beside
+/// the frames are not frames.
+pub fn simulated_stack(inputs: &[PathBuf]) -> Result<Option<(Vec<PathBuf>, allfocus::sim::Truth)>> {
+    let [dir] = inputs else { return Ok(None) };
+    if !dir.is_dir() || !dir.join("truth.json").is_file() {
+        return Ok(None);
+    }
+    let truth = allfocus::sim::Truth::load(dir)?;
+    let n = truth.plane_z_um.len();
+    let frames = (0..n)
+        .map(|i| dir.join(allfocus::sim::frame_file_name(i, n)))
+        .collect();
+    Ok(Some((frames, truth)))
+}
+
 pub fn format_name(f: PixelFormat) -> &'static str {
     match f {
         PixelFormat::Gray8 => "gray8",
@@ -162,7 +201,7 @@ pub fn format_name(f: PixelFormat) -> &'static str {
 }
 
 /// Checks what can be checked before reading any frame.
-fn check_options(opts: &StackOptions, out: &Path) -> Result<()> {
+pub fn check_options(opts: &StackOptions, out: &Path) -> Result<()> {
     if let Some(s) = opts.swing_um {
         if !(s.is_finite() && s > 0.0) {
             bail!("--swing must be a positive number of µm, got {s}");
@@ -184,11 +223,46 @@ fn frame_error(e: Error, label: &str) -> anyhow::Error {
     }
 }
 
+/// Makes the stacker of a sweep from its configuration.
+pub type MakeStacker<'a> = &'a (dyn Fn(StackConfig) -> allfocus::Result<Stacker> + Sync);
+
+/// How [`stack_to_dir_with`] runs, beyond the stacking options; `batch` uses
+/// it to share one backend between many stacks.
+#[derive(Clone, Copy, Default)]
+pub struct Pipeline<'a> {
+    /// A progress bar for this stack (shown only when stderr is a terminal).
+    pub progress: bool,
+    /// Frames decoded ahead at most; `None` = [`FrameSource`]'s default.
+    pub window: Option<usize>,
+    /// Makes the stacker; `None` = `Stacker::new(config, opts.backend)`.
+    pub stacker: Option<MakeStacker<'a>>,
+    /// Replaces the backend's reason in `summary.json` (a choice made once
+    /// for a whole batch).
+    pub backend_reason: Option<&'a str>,
+}
+
 /// Stacks `inputs` and writes every output into `out`.
 pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Result<Stacked> {
+    let pipeline = Pipeline {
+        progress: true,
+        ..Pipeline::default()
+    };
+    stack_to_dir_with(inputs, out, opts, &pipeline)
+}
+
+/// [`stack_to_dir`] with the [`Pipeline`]'s settings.
+pub fn stack_to_dir_with(
+    inputs: &[PathBuf],
+    out: &Path,
+    opts: &StackOptions,
+    pipeline: &Pipeline,
+) -> Result<Stacked> {
     let start = Instant::now();
     check_options(opts, out)?;
     let mut source = FrameSource::open(inputs)?;
+    if let Some(window) = pipeline.window {
+        source = source.with_window(window);
+    }
     let n = source.len();
     // Outputs beside the inputs would become frames of the next run.
     if let Ok(o) = out.canonicalize() {
@@ -209,7 +283,7 @@ pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Resu
 
     let mut decode = Duration::ZERO;
     let mut compute = Duration::ZERO;
-    let mut progress = Progress::new(n, "stacking");
+    let mut progress = pipeline.progress.then(|| Progress::new(n, "stacking"));
     let mut next_frame = |label: &str, decode: &mut Duration| -> Result<Frame> {
         let t = Instant::now();
         let frame = match source.next() {
@@ -225,10 +299,16 @@ pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Resu
     let config = StackConfig::new(first.width(), first.height(), first.format(), n)
         .with_swing(swing_um)
         .with_focus(opts.focus);
-    let mut stacker = Stacker::new(config, opts.backend)?;
+    let mut stacker = match pipeline.stacker {
+        Some(make) => make(config)?,
+        None => Stacker::new(config, opts.backend)?,
+    };
     let setup = t.elapsed();
     let t = Instant::now();
-    let choice = stacker.backend().clone();
+    let mut choice = stacker.backend().clone();
+    if let Some(reason) = pipeline.backend_reason {
+        choice.reason = reason.to_string();
+    }
     log::info!(
         "backend: {}{} ({})",
         backend_name(choice.backend),
@@ -244,7 +324,7 @@ pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Resu
         .map_err(|e| frame_error(e, &labels[0]))?;
     drop(first);
     compute += t.elapsed();
-    progress.inc();
+    progress.iter_mut().for_each(Progress::inc);
     for (i, label) in labels.iter().enumerate().skip(1) {
         let frame = next_frame(label, &mut decode)?;
         let t = Instant::now();
@@ -252,7 +332,7 @@ pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Resu
             .push(&frame, plane_of(i))
             .map_err(|e| frame_error(e, label))?;
         compute += t.elapsed();
-        progress.inc();
+        progress.iter_mut().for_each(Progress::inc);
     }
     let t = Instant::now();
     let result = stacker.finish()?;

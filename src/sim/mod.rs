@@ -151,6 +151,9 @@ pub struct SimConfig {
     pub pipette: bool,
     /// Depth slice spacing of the renderer, µm; `None`: `max(d/2, DOF/16)`.
     pub slice_um: Option<f64>,
+    /// Diameter of the microhand scene's sphere, µm; `None`: seeded, 20–96.
+    #[serde(default)]
+    pub sphere_diameter_um: Option<f64>,
 }
 
 impl Default for SimConfig {
@@ -172,6 +175,7 @@ impl Default for SimConfig {
             fps: 1000.0,
             pipette: false,
             slice_um: None,
+            sphere_diameter_um: None,
         }
     }
 }
@@ -268,6 +272,11 @@ impl SimConfig {
             .chain(&self.motion.spheres_um_s);
         if v.clone().any(|v| !(v.is_finite() && v.abs() <= 1e6)) {
             return bad("velocities must be finite and at most 1e6 µm/s".into());
+        }
+        if let Some(d) = self.sphere_diameter_um {
+            if !(d.is_finite() && (1.0..=1000.0).contains(&d)) {
+                return bad(format!("sphere diameter {d} µm is outside [1, 1000]"));
+            }
         }
         self.optics.validate()?;
         self.camera.validate()?;

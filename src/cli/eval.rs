@@ -1,0 +1,131 @@
+//! `allfocus eval`: scores a stack result folder (`allfocus stack --out`)
+//! against the ground truth of a simulated stack (`allfocus simulate --out`).
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use allfocus::eval::{evaluate, EvalReport};
+use allfocus::sim::Truth;
+use allfocus::{io, Frame, Pixels, StackResult};
+use anyhow::{bail, Context, Result};
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// The folder `allfocus simulate` wrote.
+    #[arg(long, value_name = "DIR")]
+    pub truth: PathBuf,
+    /// The folder `allfocus stack` wrote.
+    #[arg(long, value_name = "DIR")]
+    pub result: PathBuf,
+    /// Prints one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Reads what `allfocus stack` wrote back into a [`StackResult`] (the peak
+/// focus values are not written, so `peak` stays empty).
+pub fn load_result(dir: &Path) -> Result<StackResult> {
+    let summary_path = dir.join("summary.json");
+    let text = fs::read_to_string(&summary_path)
+        .with_context(|| format!("cannot read {}", summary_path.display()))?;
+    let summary: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not valid JSON", summary_path.display()))?;
+    let get = |key: &str| -> Result<u64> {
+        summary[key]
+            .as_u64()
+            .with_context(|| format!("{} lacks {key:?}", summary_path.display()))
+    };
+    let (width, height, planes) = (
+        get("width")? as u32,
+        get("height")? as u32,
+        get("planes")? as u32,
+    );
+    let swing_um = summary["parameters"]["swing_um"]
+        .as_f64()
+        .with_context(|| format!("{} lacks parameters.swing_um", summary_path.display()))?
+        as f32;
+    let aif_path = [dir.join("aif.png"), dir.join("aif.tif")]
+        .into_iter()
+        .find(|p| p.exists())
+        .with_context(|| format!("no aif.png or aif.tif in {}", dir.display()))?;
+    let aif = io::read_image(&aif_path)?;
+    let index = match io::read_image(dir.join("index.png"))?.into_pixels() {
+        Pixels::Gray16(v) => v,
+        Pixels::Gray8(v) => v.into_iter().map(u16::from).collect(),
+        Pixels::Rgb8(_) => bail!("index.png must be a grey image"),
+    };
+    let height_map = match io::read_image(dir.join("height.png"))?.into_pixels() {
+        Pixels::Gray8(v) => v,
+        _ => bail!("height.png must be an 8-bit grey image"),
+    };
+    let f32_map = |name: &str| -> Result<Vec<f32>> {
+        let (w, h, v) = io::read_tiff_f32(dir.join(name))?;
+        if (w, h) != (width, height) {
+            bail!("{name} is {w}x{h}, summary.json says {width}x{height}");
+        }
+        Ok(v)
+    };
+    let result = StackResult {
+        width,
+        height,
+        planes,
+        swing_um,
+        planes_pushed: planes,
+        aif: Frame::new(aif.width(), aif.height(), aif.into_pixels())?,
+        index,
+        height_map,
+        peak: Vec::new(),
+        depth_um: f32_map("depth.tif")?,
+        confidence: f32_map("confidence.tif")?,
+    };
+    Ok(result)
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let truth = Truth::load(&args.truth)?;
+    let result = load_result(&args.result)?;
+    let report = evaluate(&truth, &result)?;
+    if args.json {
+        say!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_report(&report);
+    }
+    Ok(())
+}
+
+/// The report as a short table.
+pub fn print_report(r: &EvalReport) {
+    let d = &r.depth;
+    say!(
+        "{}x{}, {} planes of {:.3} µm (SWING {} µm)",
+        r.width,
+        r.height,
+        r.planes,
+        r.plane_um,
+        r.swing_um
+    );
+    say!(
+        "  AIF   PSNR {:.2} dB, SSIM {:.4}",
+        r.aif.psnr_db,
+        r.aif.ssim
+    );
+    say!(
+        "  depth over {} mask pixels: RMSE {:.3} µm ({:.3} planes), MAE {:.3} µm, bias {:+.3} µm, {:.1} % within one plane",
+        d.pixels,
+        d.rmse_um,
+        d.rmse_planes,
+        d.mae_um,
+        d.bias_um,
+        100.0 * d.within_one_plane
+    );
+    say!(
+        "  RMSE of the plane index alone {:.3} µm, of HEIGHT (Eq. 1) {:.3} µm",
+        d.index_rmse_um,
+        d.height_rmse_um
+    );
+    say!(
+        "  RMSE over the most confident 80 % {:.3} µm, 50 % {:.3} µm",
+        d.confident_80_rmse_um,
+        d.confident_50_rmse_um
+    );
+}
