@@ -1,0 +1,81 @@
+//! `--resume`: whether a stack's outputs are complete and up to date.
+
+use std::fs;
+use std::path::Path;
+
+use allfocus::io::{tmp_path, FrameSource};
+use serde_json::Value;
+
+use super::super::stack::{
+    StackOptions, AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
+};
+use super::discover::StackSpec;
+
+/// What an earlier run recorded of a stack that is up to date.
+pub struct Prior {
+    pub planes: usize,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// `Some` when `out/summary.json` exists and (1) its parameters equal
+/// `opts` (the SWING after its default of 1 µm per plane), (2) it lists the
+/// same input file names in the same order as the stack has now, each last
+/// modified before `summary.json` was written, and (3) every output it lists
+/// exists. The backend is not compared: both give the same results.
+pub fn up_to_date(spec: &StackSpec, out: &Path, opts: &StackOptions) -> Option<Prior> {
+    let path = out.join(SUMMARY_JSON);
+    let written = fs::metadata(&path).ok()?.modified().ok()?;
+    let v: Value = serde_json::from_slice(&fs::read(&path).ok()?).ok()?;
+    let planes = v["planes"].as_u64()? as usize;
+    let p = &v["parameters"];
+    let swing = opts.swing_um.unwrap_or(planes as f32);
+    let same = p["dispersion_radius"].as_u64()? == u64::from(opts.focus.dispersion_radius)
+        && p["area_radius"].as_u64()? == u64::from(opts.focus.area_radius)
+        && p["descending"].as_bool()? == opts.descending
+        && p["swing_um"].as_f64()? as f32 == swing;
+    if !same {
+        return None;
+    }
+    let source = FrameSource::open(&spec.inputs).ok()?;
+    let recorded = v["inputs"].as_array()?;
+    if source.len() != planes || recorded.len() != source.inputs().len() {
+        return None;
+    }
+    for (old, now) in recorded.iter().zip(source.inputs()) {
+        if Path::new(old.as_str()?).file_name() != now.file_name() {
+            return None;
+        }
+        if fs::metadata(now).ok()?.modified().ok()? >= written {
+            return None;
+        }
+    }
+    for name in v["outputs"].as_array()? {
+        if !out.join(name.as_str()?).is_file() {
+            return None;
+        }
+    }
+    Some(Prior {
+        planes,
+        width: v["width"].as_u64()? as u32,
+        height: v["height"].as_u64()? as u32,
+    })
+}
+
+/// Removes the `NAME.tmp` files a killed run may have left in `out`.
+pub fn remove_stale_temps(out: &Path) {
+    for name in [
+        AIF_PNG,
+        AIF_TIF,
+        HEIGHT_PNG,
+        INDEX_PNG,
+        DEPTH_TIF,
+        CONFIDENCE_TIF,
+        SUMMARY_JSON,
+    ] {
+        let tmp = tmp_path(&out.join(name));
+        if tmp.is_file() {
+            let _ = fs::remove_file(tmp);
+        }
+    }
+}
