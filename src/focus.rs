@@ -122,3 +122,231 @@ pub fn iqm_map_reference(frame: &FrameView<'_>, params: &FocusParams) -> Vec<u32
     }
     out
 }
+
+/// The focus measures the stacker can select by. All are integers, so both
+/// backends agree exactly; each is a per-pixel value summed over the
+/// (2a+1)² area of [`FocusParams::area_radius`] (edges clamped).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum FocusMeasure {
+    /// Paper A Eq. (1): the sum of absolute differences D over the (2r+1)²
+    /// neighbourhood, summed over the area.
+    #[default]
+    Iqm,
+    /// Nayar's sum-modified-Laplacian: `|2I − I(x−s,y) − I(x+s,y)| +
+    /// |2I − I(x,y−s) − I(x,y+s)|` with step s = the dispersion radius,
+    /// summed over the area.
+    Mlap,
+    /// Tenengrad: `Gx² + Gy²` of the 3×3 Sobel operator, summed over the area.
+    Tenengrad,
+    /// Grey-level variance of the area, as the exact integer `n·ΣI² − (ΣI)²`
+    /// (= n²·variance, n = (2a+1)²).
+    Variance,
+}
+
+impl FocusMeasure {
+    pub const ALL: [FocusMeasure; 4] = [
+        FocusMeasure::Iqm,
+        FocusMeasure::Mlap,
+        FocusMeasure::Tenengrad,
+        FocusMeasure::Variance,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            FocusMeasure::Iqm => "iqm",
+            FocusMeasure::Mlap => "mlap",
+            FocusMeasure::Tenengrad => "tenengrad",
+            FocusMeasure::Variance => "variance",
+        }
+    }
+
+    /// A stable numeric code (shared with the shaders' parameters).
+    pub fn code(self) -> u32 {
+        self as u32
+    }
+
+    /// The largest focus value any pixel can reach with these parameters and
+    /// samples up to `max_value`.
+    pub fn max_value(self, p: &FocusParams, max_value: u32) -> u64 {
+        let n = (2 * p.area_radius as u64 + 1).pow(2);
+        let m = max_value as u64;
+        match self {
+            FocusMeasure::Iqm => p.max_iqm(max_value),
+            FocusMeasure::Mlap => 4 * m * n,
+            FocusMeasure::Tenengrad => 2 * (4 * m).pow(2) * n,
+            FocusMeasure::Variance => n * n * m * m,
+        }
+    }
+
+    /// Checks that the measure fits 32 bits for `p` and `format`.
+    pub fn validate(self, p: &FocusParams, format: PixelFormat) -> Result<()> {
+        p.validate(format)?;
+        if self.max_value(p, format.max_value()) >= u32::MAX as u64 {
+            return Err(Error::InvalidParameter(format!(
+                "the {} measure with area radius {} can overflow 32 bits for {format:?} input{}",
+                self.name(),
+                p.area_radius,
+                if format == PixelFormat::Gray16 {
+                    " (use iqm or mlap for 16-bit frames)"
+                } else {
+                    " (use a smaller area radius)"
+                }
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl std::str::FromStr for FocusMeasure {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        FocusMeasure::ALL
+            .into_iter()
+            .find(|m| m.name() == s.to_ascii_lowercase())
+            .ok_or_else(|| {
+                Error::InvalidParameter(format!(
+                    "unknown focus measure {s:?} (iqm, mlap, tenengrad or variance)"
+                ))
+            })
+    }
+}
+
+/// The per-pixel value of `measure` before the area sum (not used for
+/// variance, whose area statistic is not a sum of per-pixel values).
+pub fn point_reference(
+    frame: &FrameView<'_>,
+    measure: FocusMeasure,
+    r: u32,
+    x: u32,
+    y: u32,
+) -> u32 {
+    let (w, h) = (frame.width(), frame.height());
+    let at = |dx: i64, dy: i64| {
+        frame
+            .focus_value(clamp_coord(y as i64 + dy, h) * w as usize + clamp_coord(x as i64 + dx, w))
+            as i64
+    };
+    match measure {
+        FocusMeasure::Iqm => dispersion_reference(frame, r, x, y),
+        FocusMeasure::Mlap => {
+            let s = r as i64;
+            let c = 2 * at(0, 0);
+            ((c - at(-s, 0) - at(s, 0)).abs() + (c - at(0, -s) - at(0, s)).abs()) as u32
+        }
+        FocusMeasure::Tenengrad => {
+            let gx = at(1, -1) + 2 * at(1, 0) + at(1, 1) - at(-1, -1) - 2 * at(-1, 0) - at(-1, 1);
+            let gy = at(-1, 1) + 2 * at(0, 1) + at(1, 1) - at(-1, -1) - 2 * at(0, -1) - at(1, -1);
+            (gx * gx + gy * gy) as u32
+        }
+        FocusMeasure::Variance => 0,
+    }
+}
+
+/// The focus value of `measure` at (x, y), straight from its definition.
+pub fn measure_reference(
+    frame: &FrameView<'_>,
+    measure: FocusMeasure,
+    p: &FocusParams,
+    x: u32,
+    y: u32,
+) -> u32 {
+    if measure == FocusMeasure::Iqm {
+        return iqm_reference(frame, p, x, y);
+    }
+    let (w, h) = (frame.width(), frame.height());
+    let a = p.area_radius as i64;
+    let (mut s, mut s1, mut s2, mut n) = (0u64, 0u64, 0u64, 0u64);
+    for j in -a..=a {
+        for i in -a..=a {
+            let xx = clamp_coord(x as i64 + i, w) as u32;
+            let yy = clamp_coord(y as i64 + j, h) as u32;
+            if measure == FocusMeasure::Variance {
+                let v = frame.focus_value(yy as usize * w as usize + xx as usize) as u64;
+                s1 += v;
+                s2 += v * v;
+                n += 1;
+            } else {
+                s += point_reference(frame, measure, p.dispersion_radius, xx, yy) as u64;
+            }
+        }
+    }
+    if measure == FocusMeasure::Variance {
+        (n * s2 - s1 * s1) as u32
+    } else {
+        s as u32
+    }
+}
+
+/// The focus value of every pixel of a frame, computed fast: the per-pixel
+/// values row-parallel, then separable area sums (exact integers, equal to
+/// [`measure_reference`]). `out` gets W×H values. The CPU stacker uses it for
+/// every measure but IQM, which it fuses into its own pipeline.
+pub fn measure_map(
+    frame: &FrameView<'_>,
+    measure: FocusMeasure,
+    p: &FocusParams,
+    out: &mut Vec<u32>,
+) {
+    use rayon::prelude::*;
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let a = p.area_radius as usize;
+    let n = w * h;
+    // One or two per-pixel channels, then their area sums.
+    let channels: Vec<Vec<u64>> = if measure == FocusMeasure::Variance {
+        let v: Vec<u64> = (0..n)
+            .into_par_iter()
+            .map(|i| frame.focus_value(i) as u64)
+            .collect();
+        let v2 = v.par_iter().map(|x| x * x).collect();
+        vec![v, v2]
+    } else {
+        let mut pm = vec![0u64; n];
+        pm.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for (x, o) in row.iter_mut().enumerate() {
+                *o =
+                    point_reference(frame, measure, p.dispersion_radius, x as u32, y as u32) as u64;
+            }
+        });
+        vec![pm]
+    };
+    let sums: Vec<Vec<u64>> = channels.into_iter().map(|c| box_sum(&c, w, h, a)).collect();
+    out.resize(n, 0);
+    let count = ((2 * a + 1) * (2 * a + 1)) as u64;
+    out.par_iter_mut().enumerate().for_each(|(i, o)| {
+        *o = if measure == FocusMeasure::Variance {
+            (count * sums[1][i] - sums[0][i] * sums[0][i]) as u32
+        } else {
+            sums[0][i] as u32
+        };
+    });
+}
+
+/// Σ over the clamped (2a+1)² area of every pixel, separably: vertical sums
+/// per row, then horizontal sums, both over clamped indices.
+fn box_sum(v: &[u64], w: usize, h: usize, a: usize) -> Vec<u64> {
+    use rayon::prelude::*;
+    let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    let mut vert = vec![0u64; w * h];
+    vert.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for j in -(a as isize)..=(a as isize) {
+            let src = &v[clamp(y as isize + j, h) * w..][..w];
+            for (o, s) in row.iter_mut().zip(src) {
+                *o += s;
+            }
+        }
+    });
+    let mut out = vec![0u64; w * h];
+    out.par_chunks_mut(w)
+        .zip(vert.par_chunks(w))
+        .for_each(|(o, row)| {
+            for (x, ov) in o.iter_mut().enumerate() {
+                *ov = (-(a as isize)..=(a as isize))
+                    .map(|i| row[clamp(x as isize + i, w)])
+                    .sum();
+            }
+        });
+    out
+}

@@ -1,7 +1,10 @@
 //! The CPU path against the equation: hand-computed fixtures, the naive
 //! reference of paper A Eq. (1), and push-order independence.
 
-use allfocus::focus::{dispersion_reference, iqm_map_reference, iqm_reference};
+use allfocus::focus::{
+    dispersion_reference, iqm_map_reference, iqm_reference, measure_map, measure_reference,
+    FocusMeasure,
+};
 use allfocus::stack::reference::stack_reference;
 use allfocus::{Backend, Error, FocusParams, Frame, FrameView, PixelFormat, StackConfig, Stacker};
 use proptest::prelude::*;
@@ -65,7 +68,13 @@ fn sharpest_plane_wins_and_height_follows_eq1() {
     let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
     for k in 0..4 {
         let v: Vec<u8> = (0..30)
-            .map(|i| if k == 2 && (i % 6 + i / 6) % 2 == 0 { 200 } else { 50 })
+            .map(|i| {
+                if k == 2 && (i % 6 + i / 6) % 2 == 0 {
+                    200
+                } else {
+                    50
+                }
+            })
             .collect();
         s.push(&gray(6, 5, &v), k).unwrap();
     }
@@ -84,7 +93,11 @@ fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
         1u32..40,
         1u32..30,
         1usize..12,
-        prop_oneof![Just(PixelFormat::Gray8), Just(PixelFormat::Gray16), Just(PixelFormat::Rgb8)],
+        prop_oneof![
+            Just(PixelFormat::Gray8),
+            Just(PixelFormat::Gray16),
+            Just(PixelFormat::Rgb8)
+        ],
         1u32..4,
         0u32..4,
         0u8..3,
@@ -114,14 +127,22 @@ fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
                 });
             let px = (w * h) as usize;
             let frames = (0..n)
-                .map(|_| match format {
-                    PixelFormat::Gray8 => Frame::gray8(w, h, (0..px).map(|_| sample(next()) as u8).collect()),
-                    PixelFormat::Gray16 => {
-                        Frame::gray16(w, h, (0..px).map(|_| sample(next()).wrapping_mul(257)).collect())
+                .map(|_| {
+                    match format {
+                        PixelFormat::Gray8 => {
+                            Frame::gray8(w, h, (0..px).map(|_| sample(next()) as u8).collect())
+                        }
+                        PixelFormat::Gray16 => Frame::gray16(
+                            w,
+                            h,
+                            (0..px).map(|_| sample(next()).wrapping_mul(257)).collect(),
+                        ),
+                        PixelFormat::Rgb8 => {
+                            Frame::rgb8(w, h, (0..3 * px).map(|_| sample(next()) as u8).collect())
+                        }
                     }
-                    PixelFormat::Rgb8 => Frame::rgb8(w, h, (0..3 * px).map(|_| sample(next()) as u8).collect()),
-                }
-                .unwrap())
+                    .unwrap()
+                })
                 .collect();
             (cfg, frames)
         })
@@ -187,7 +208,15 @@ fn consecutive_sweeps_reuse_state_cleanly() {
     let cfg = StackConfig::new(33, 17, PixelFormat::Gray8, 5);
     let mk = |seed: u32| -> Vec<Frame> {
         (0..5)
-            .map(|k| gray(33, 17, &(0..33 * 17).map(|i| ((i * (k + 3) * seed + 7) % 253) as u8).collect::<Vec<_>>()))
+            .map(|k| {
+                gray(
+                    33,
+                    17,
+                    &(0..33 * 17)
+                        .map(|i| ((i * (k + 3) * seed + 7) % 253) as u8)
+                        .collect::<Vec<_>>(),
+                )
+            })
             .collect()
     };
     let (a, b) = (mk(1), mk(2));
@@ -209,23 +238,148 @@ fn bad_inputs_are_typed_errors() {
     let cfg = StackConfig::new(4, 4, PixelFormat::Gray8, 2);
     let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
     assert!(matches!(s.finish(), Err(Error::EmptyStack)));
-    assert!(matches!(s.push(&gray(3, 4, &[0; 12]), 0), Err(Error::SizeMismatch { .. })));
+    assert!(matches!(
+        s.push(&gray(3, 4, &[0; 12]), 0),
+        Err(Error::SizeMismatch { .. })
+    ));
     let rgb = Frame::rgb8(4, 4, vec![0; 48]).unwrap();
     assert!(matches!(s.push(&rgb, 0), Err(Error::FormatMismatch { .. })));
-    assert!(matches!(s.push(&gray(4, 4, &[0; 16]), 2), Err(Error::PlaneOutOfRange { .. })));
+    assert!(matches!(
+        s.push(&gray(4, 4, &[0; 16]), 2),
+        Err(Error::PlaneOutOfRange { .. })
+    ));
     s.push(&gray(4, 4, &[0; 16]), 1).unwrap();
-    assert!(matches!(s.push(&gray(4, 4, &[0; 16]), 1), Err(Error::DuplicatePlane(1))));
-    assert!(matches!(Frame::gray8(0, 4, vec![]), Err(Error::ZeroSize { .. })));
-    assert!(matches!(Frame::gray8(2, 2, vec![0; 3]), Err(Error::BufferLength { .. })));
+    assert!(matches!(
+        s.push(&gray(4, 4, &[0; 16]), 1),
+        Err(Error::DuplicatePlane(1))
+    ));
+    assert!(matches!(
+        Frame::gray8(0, 4, vec![]),
+        Err(Error::ZeroSize { .. })
+    ));
+    assert!(matches!(
+        Frame::gray8(2, 2, vec![0; 3]),
+        Err(Error::BufferLength { .. })
+    ));
     let bad = |c: StackConfig| Stacker::new(c, Backend::Cpu).err();
-    assert!(matches!(bad(StackConfig { planes: 0, ..cfg }), Some(Error::EmptyStack)));
-    assert!(matches!(bad(cfg.with_swing(0.0)), Some(Error::InvalidParameter(_))));
-    assert!(matches!(bad(cfg.with_swing(f32::NAN)), Some(Error::InvalidParameter(_))));
-    let focus = |r, a| cfg.with_focus(FocusParams { dispersion_radius: r, area_radius: a });
+    assert!(matches!(
+        bad(StackConfig { planes: 0, ..cfg }),
+        Some(Error::EmptyStack)
+    ));
+    assert!(matches!(
+        bad(cfg.with_swing(0.0)),
+        Some(Error::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        bad(cfg.with_swing(f32::NAN)),
+        Some(Error::InvalidParameter(_))
+    ));
+    let focus = |r, a| {
+        cfg.with_focus(FocusParams {
+            dispersion_radius: r,
+            area_radius: a,
+        })
+    };
     assert!(matches!(bad(focus(0, 2)), Some(Error::InvalidParameter(_))));
-    assert!(matches!(bad(focus(1, 99)), Some(Error::InvalidParameter(_))));
+    assert!(matches!(
+        bad(focus(1, 99)),
+        Some(Error::InvalidParameter(_))
+    ));
     // 16-bit with the largest radii overflows 32-bit IQM: refused, not wrapped.
-    let wide = StackConfig::new(4, 4, PixelFormat::Gray16, 2)
-        .with_focus(FocusParams { dispersion_radius: 8, area_radius: 16 });
+    let wide = StackConfig::new(4, 4, PixelFormat::Gray16, 2).with_focus(FocusParams {
+        dispersion_radius: 8,
+        area_radius: 16,
+    });
     assert!(matches!(bad(wide), Some(Error::InvalidParameter(_))));
+}
+
+#[test]
+fn other_measures_by_hand() {
+    // 3×3, centre 9 on 1: the modified Laplacian at the centre is 2·|18 − 2| = 32.
+    let f = gray(3, 3, &[1, 1, 1, 1, 9, 1, 1, 1, 1]);
+    let p0 = FocusParams {
+        dispersion_radius: 1,
+        area_radius: 0,
+    };
+    assert_eq!(
+        measure_reference(&f.view(), FocusMeasure::Mlap, &p0, 1, 1),
+        32
+    );
+    // Sobel of a symmetric peak is zero at the peak…
+    assert_eq!(
+        measure_reference(&f.view(), FocusMeasure::Tenengrad, &p0, 1, 1),
+        0
+    );
+    // …and at (0,1) (clamped left column) Gx = 2·(9−1) = 16, Gy = 0: 256.
+    assert_eq!(
+        measure_reference(&f.view(), FocusMeasure::Tenengrad, &p0, 0, 1),
+        256
+    );
+    // Variance over the whole 3×3 (a = 1 at the centre): n·ΣI² − (ΣI)² = 9·89 − 17² = 512.
+    let p1 = FocusParams {
+        dispersion_radius: 1,
+        area_radius: 1,
+    };
+    assert_eq!(
+        measure_reference(&f.view(), FocusMeasure::Variance, &p1, 1, 1),
+        512
+    );
+    // A flat frame has no focus under any measure.
+    let flat = gray(4, 3, &[50; 12]);
+    for m in FocusMeasure::ALL {
+        assert_eq!(measure_reference(&flat.view(), m, &p1, 2, 1), 0, "{m:?}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    #[test]
+    fn measure_maps_equal_the_definitions((cfg, frames) in frames_strategy(), m in 0usize..4) {
+        let measure = FocusMeasure::ALL[m];
+        prop_assume!(measure.validate(&cfg.focus, cfg.format).is_ok());
+        let f = frames[0].view();
+        let mut map = Vec::new();
+        measure_map(&f, measure, &cfg.focus, &mut map);
+        for y in 0..cfg.height {
+            for x in 0..cfg.width {
+                let want = measure_reference(&f, measure, &cfg.focus, x, y);
+                prop_assert_eq!(map[(y * cfg.width + x) as usize], want, "{:?} at ({}, {})", measure, x, y);
+            }
+        }
+    }
+
+    #[test]
+    fn every_measure_stacks_like_the_reference((cfg, frames) in frames_strategy(), m in 1usize..4) {
+        let cfg = cfg.with_measure(FocusMeasure::ALL[m]);
+        prop_assume!(cfg.validate().is_ok());
+        let views: Vec<FrameView> = frames.iter().map(|f| f.view()).collect();
+        let want = stack_reference(&cfg, &views).unwrap();
+        let got = run(cfg, &frames, &(0..frames.len()).collect::<Vec<_>>());
+        prop_assert_eq!(&got.index, &want.index);
+        prop_assert_eq!(&got.aif, &want.aif);
+        prop_assert_eq!(&got.peak, &want.peak);
+        prop_assert_eq!(&got.depth_um, &want.depth_um);
+    }
+}
+
+#[test]
+fn measures_that_overflow_are_refused() {
+    let c = StackConfig::new(8, 8, PixelFormat::Gray16, 3).with_measure(FocusMeasure::Tenengrad);
+    assert!(matches!(
+        Stacker::new(c, Backend::Cpu).err(),
+        Some(Error::InvalidParameter(_))
+    ));
+    let c = StackConfig::new(8, 8, PixelFormat::Gray8, 3)
+        .with_measure(FocusMeasure::Variance)
+        .with_focus(FocusParams {
+            dispersion_radius: 1,
+            area_radius: 9,
+        });
+    assert!(matches!(
+        Stacker::new(c, Backend::Cpu).err(),
+        Some(Error::InvalidParameter(_))
+    ));
+    assert!("laplace".parse::<FocusMeasure>().is_err());
+    assert_eq!("MLAP".parse::<FocusMeasure>().unwrap(), FocusMeasure::Mlap);
 }

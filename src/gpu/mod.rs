@@ -1,11 +1,36 @@
-//! The GPU backend (WGSL compute shaders in `shaders/`, through wgpu).
-//! STUB: being implemented.
+//! The GPU backend: the streaming stacker as WGSL compute shaders (top-level
+//! `shaders/`) on wgpu, bit-exact with the CPU path on every integer output.
+//!
+//! Three kernels, each with a CPU twin in [`twin`] on the same parameter
+//! structs ([`crate::stack::SweepParams`] plus [`BandParams`] /
+//! [`BatchParams`]):
+//! - `iqm.wgsl`: paper A Eq. (1), D and the (2a+1)² area sum of one frame.
+//!   One invocation walks a segment of rows for a quad of 4 columns with a
+//!   sliding window in registers (no shared memory, no barriers);
+//! - `select.wgsl`: the running max-focus selection (greater IQM wins, ties go
+//!   to the lower plane) with the neighbour values and the focus sum, over a
+//!   batch of up to [`layout::BATCH`] frames, so the per-pixel state is read
+//!   and written once per batch;
+//! - `finalize.wgsl`: HEIGHT of paper B Eq. (1), depth in µm and confidence,
+//!   the twin of [`crate::stack::finalize_pixel`].
+//!
+//! Frames too large for one storage binding are cut into bands of rows, each
+//! with its own buffers and a halo of r + a rows ([`layout::Plan`]).
+//!
+//! On lavapipe (2 cores) a 512×512 Gray8 sweep runs at about 6 ns per pixel
+//! and frame (`examples/gpu_probe.rs`). Two things matter there: a memory
+//! access costs as much as dozens of ALU operations, and loops must unroll so
+//! the windows live in registers (hence constant trip counts through
+//! pipeline overrides, and no wgpu loop-bounding counter).
 
-use std::sync::Arc;
+pub mod layout;
+mod stacker;
+pub mod twin;
 
 use crate::error::{Error, Result};
-use crate::frame::FrameView;
-use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
+
+pub use layout::{BandParams, BatchParams, PushParams};
+pub use stacker::GpuStacker;
 
 /// Options of the GPU backend.
 #[derive(Debug, Clone, Copy, Default)]
@@ -23,39 +48,112 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
 }
 
-impl GpuContext {
-    pub fn new() -> Result<Self> {
-        Err(Error::NoAdapter(" (GPU backend not built yet)".into()))
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+    wgpu::Instance::new(desc)
+}
+
+/// Every adapter of the compiled-in backends (never GL).
+fn adapters() -> Vec<wgpu::Adapter> {
+    let inst = instance();
+    pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()))
+        .into_iter()
+        .filter(|a| {
+            matches!(
+                a.get_info().backend,
+                wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12
+            )
+        })
+        .collect()
+}
+
+/// Preference order: discrete, integrated, virtual, other, then software.
+fn rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
     }
+}
+
+fn best_adapter() -> Option<wgpu::Adapter> {
+    adapters()
+        .into_iter()
+        .min_by_key(|a| rank(a.get_info().device_type))
+}
+
+impl GpuContext {
+    /// Opens the best adapter: a hardware GPU (discrete, then integrated, then
+    /// virtual) or else a software Vulkan one such as lavapipe.
+    pub fn new() -> Result<Self> {
+        let adapter =
+            best_adapter().ok_or_else(|| Error::NoAdapter(" (Vulkan, Metal or DX12)".into()))?;
+        Self::open(&adapter)
+    }
+
+    fn open(adapter: &wgpu::Adapter) -> Result<Self> {
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("allfocus"),
+            required_features: wgpu::Features::empty(),
+            required_limits: adapter.limits(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+            .map_err(|e| Error::Gpu(format!("request_device: {e}")))?;
+        Ok(Self::from_device(device, queue, adapter.get_info()))
+    }
+
+    /// Wraps a device and queue the caller already has; limits are read from
+    /// the device.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, info: wgpu::AdapterInfo) -> Self {
+        let limits = device.limits();
+        GpuContext {
+            device,
+            queue,
+            info,
+            limits,
+        }
+    }
+
     pub fn adapter_name(&self) -> String {
         self.info.name.clone()
+    }
+
+    /// Whether the adapter is a software rasteriser (lavapipe, WARP, ...).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
     }
 }
 
 /// What `Backend::Auto` found.
+#[allow(clippy::large_enum_variant)] // made once per stacker; the context is moved on
 pub enum AutoPick {
     Hardware(GpuContext),
+    /// No hardware GPU: run on the CPU, for this reason.
     Cpu(String),
 }
 
+/// Picks a hardware GPU when there is one; a software adapter is slower than
+/// the CPU path on the same cores, so it yields [`AutoPick::Cpu`].
 pub fn auto_adapter() -> AutoPick {
-    AutoPick::Cpu("auto: no hardware GPU".into())
-}
-
-pub struct GpuStacker {}
-
-impl GpuStacker {
-    pub fn new(_ctx: Arc<GpuContext>, _config: &StackConfig, _options: GpuOptions) -> Result<Self> {
-        Err(Error::NoAdapter(String::new()))
+    let Some(adapter) = best_adapter() else {
+        return AutoPick::Cpu("auto: no GPU adapter found".into());
+    };
+    let info = adapter.get_info();
+    if info.device_type == wgpu::DeviceType::Cpu {
+        return AutoPick::Cpu(format!(
+            "auto: only a software adapter ({}, {:?}) was found; the CPU path is 10-25x faster on the same cores",
+            info.name, info.backend
+        ));
     }
-}
-
-impl SweepEngine for GpuStacker {
-    fn push(&mut self, _frame: FrameView<'_>, _plane: u32, _nb: Neighbour) -> Result<()> {
-        Err(Error::NoAdapter(String::new()))
-    }
-    fn finish(&mut self, _planes_pushed: u32) -> Result<StackResult> {
-        Err(Error::NoAdapter(String::new()))
+    match GpuContext::open(&adapter) {
+        Ok(ctx) => AutoPick::Hardware(ctx),
+        Err(e) => AutoPick::Cpu(format!("auto: {} could not be opened: {e}", info.name)),
     }
 }
 
@@ -74,5 +172,23 @@ pub struct AdapterSummary {
 
 /// Every adapter wgpu sees (Vulkan, Metal, DX12), in enumeration order.
 pub fn list_adapters() -> Vec<AdapterSummary> {
-    Vec::new()
+    adapters()
+        .iter()
+        .map(|a| {
+            let info = a.get_info();
+            let l = a.limits();
+            AdapterSummary {
+                name: info.name,
+                backend: format!("{:?}", info.backend),
+                device_type: format!("{:?}", info.device_type),
+                driver: format!("{} {}", info.driver, info.driver_info)
+                    .trim()
+                    .to_string(),
+                max_storage_buffer_binding_size: l.max_storage_buffer_binding_size,
+                max_buffer_size: l.max_buffer_size,
+                max_compute_workgroup_size_x: l.max_compute_workgroup_size_x,
+                max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
+            }
+        })
+        .collect()
 }

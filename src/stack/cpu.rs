@@ -26,6 +26,7 @@ use super::{
     finalize_pixel, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
 };
 use crate::error::Result;
+use crate::focus::{measure_map, FocusMeasure, FocusParams};
 use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 
 /// Frames processed together; bounds the engine's frame memory.
@@ -194,6 +195,8 @@ struct Slot<S> {
     nb: Neighbour,
     samples: Vec<S>,
     rgb: Vec<u32>,
+    /// The focus value of every pixel, for measures other than IQM (`w` wide).
+    map: Vec<u32>,
 }
 
 /// Width of the register blocks every row loop works in. Rows are padded to
@@ -335,49 +338,56 @@ impl<L: Lane, P: Pix> Band<L, P> {
         let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
         for y in self.y0..self.y1 {
             for (s, slot) in slots.iter().enumerate() {
-                let (ring, vsum) = (&mut self.ring[s], &mut self.vsum[s]);
-                let vs = &mut vsum[a..a + wp];
-                // The D rows entering the window: all 2a+1 on the band's first
-                // row, then one per row (the running vertical sum).
-                let entering = if y == self.y0 {
-                    vs.iter_mut().for_each(|v| *v = L::default());
-                    y0 - a as isize..y0 + a as isize + 1
-                } else {
-                    y as isize + a as isize..y as isize + a as isize + 1
-                };
-                for vy in entering {
-                    let yc = g.clamp_row(vy);
-                    for (q, row) in rows.iter_mut().enumerate().take(2 * g.r + 1) {
-                        let yy = g.clamp_row(yc as isize + q as isize - g.r as isize);
-                        *row = &slot.samples[yy * g.pw()..(yy + 1) * g.pw()];
-                    }
-                    let at = vy.rem_euclid(n_ring) as usize * wp;
-                    let leaving = y != self.y0;
-                    for x0 in (0..wp).step_by(BLOCK) {
-                        let d: [L; BLOCK] = disp_block(&rows[..=2 * g.r], g.r, x0);
-                        let old: &mut [L; BLOCK] = block_mut(ring, at + x0);
-                        let v: &mut [L; BLOCK] = block_mut(vs, x0);
-                        for i in 0..BLOCK {
-                            let out = if leaving { old[i] } else { L::default() };
-                            v[i] = v[i].wadd(d[i]).wsub(out);
-                            old[i] = d[i];
-                        }
-                    }
-                }
-                // Clamp the area sum at the left and right image edges.
-                let (first, last) = (vsum[a], vsum[a + g.w - 1]);
-                vsum[..a].iter_mut().for_each(|v| *v = first);
-                vsum[a + g.w..a + g.w + a]
-                    .iter_mut()
-                    .for_each(|v| *v = last);
                 let o = (y - self.y0) * wp;
                 let row = &slot.samples[y * g.pw() + g.r..];
                 let inv = (0xFFFF - slot.plane) as u16;
                 let iqm_row = &mut self.iqm;
-                iqm_row.copy_from_slice(&vsum[..wp]);
-                for j in 1..=2 * a {
-                    for (o, &v) in iqm_row.iter_mut().zip(&vsum[j..j + wp]) {
-                        *o = o.wadd(v);
+                if slot.map.is_empty() {
+                    let (ring, vsum) = (&mut self.ring[s], &mut self.vsum[s]);
+                    let vs = &mut vsum[a..a + wp];
+                    // The D rows entering the window: all 2a+1 on the band's first
+                    // row, then one per row (the running vertical sum).
+                    let entering = if y == self.y0 {
+                        vs.iter_mut().for_each(|v| *v = L::default());
+                        y0 - a as isize..y0 + a as isize + 1
+                    } else {
+                        y as isize + a as isize..y as isize + a as isize + 1
+                    };
+                    for vy in entering {
+                        let yc = g.clamp_row(vy);
+                        for (q, row) in rows.iter_mut().enumerate().take(2 * g.r + 1) {
+                            let yy = g.clamp_row(yc as isize + q as isize - g.r as isize);
+                            *row = &slot.samples[yy * g.pw()..(yy + 1) * g.pw()];
+                        }
+                        let at = vy.rem_euclid(n_ring) as usize * wp;
+                        let leaving = y != self.y0;
+                        for x0 in (0..wp).step_by(BLOCK) {
+                            let d: [L; BLOCK] = disp_block(&rows[..=2 * g.r], g.r, x0);
+                            let old: &mut [L; BLOCK] = block_mut(ring, at + x0);
+                            let v: &mut [L; BLOCK] = block_mut(vs, x0);
+                            for i in 0..BLOCK {
+                                let out = if leaving { old[i] } else { L::default() };
+                                v[i] = v[i].wadd(d[i]).wsub(out);
+                                old[i] = d[i];
+                            }
+                        }
+                    }
+                    // Clamp the area sum at the left and right image edges.
+                    let (first, last) = (vsum[a], vsum[a + g.w - 1]);
+                    vsum[..a].iter_mut().for_each(|v| *v = first);
+                    vsum[a + g.w..a + g.w + a]
+                        .iter_mut()
+                        .for_each(|v| *v = last);
+                    iqm_row.copy_from_slice(&vsum[..wp]);
+                    for j in 1..=2 * a {
+                        for (o, &v) in iqm_row.iter_mut().zip(&vsum[j..j + wp]) {
+                            *o = o.wadd(v);
+                        }
+                    }
+                } else {
+                    // A measure computed ahead into a map (all but IQM).
+                    for (o, &v) in iqm_row.iter_mut().zip(&slot.map[y * g.w..(y + 1) * g.w]) {
+                        *o = L::from_u32(v);
                     }
                 }
                 for x0 in (0..wp).step_by(BLOCK) {
@@ -418,6 +428,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
 /// All bands and the batch of one lane/sample/pixel combination.
 struct Engine<L: Lane, S: Sample, P: Pix> {
     g: Geometry,
+    measure: FocusMeasure,
+    focus: FocusParams,
     bands: Vec<Band<L, P>>,
     slots: Vec<Slot<S>>,
     filled: usize,
@@ -456,10 +468,13 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                 nb: Neighbour::None,
                 samples: vec![S::default(); g.pw() * g.h],
                 rgb: vec![0; rgb],
+                map: Vec::new(),
             })
             .collect();
         Engine {
             g,
+            measure: c.measure,
+            focus: c.focus,
             bands,
             slots,
             filled: 0,
@@ -470,7 +485,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
     /// Copies a frame into the next batch slot; `fill(samples_row, rgb_row, y)`
     /// writes image row y (`w` samples, and `w` packed pixels for RGB).
     /// Processes the batch when it is full.
-    fn push_with<F>(&mut self, plane: u32, nb: Neighbour, fill: F)
+    fn push_with<F>(&mut self, frame: &FrameView<'_>, plane: u32, nb: Neighbour, fill: F)
     where
         F: Fn(&mut [S], &mut [u32], usize) + Sync,
     {
@@ -478,6 +493,9 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         let slot = &mut self.slots[self.filled];
         slot.plane = plane;
         slot.nb = nb;
+        if self.measure != FocusMeasure::Iqm {
+            measure_map(frame, self.measure, &self.focus, &mut slot.map);
+        }
         let mut rgb_rows: Vec<&mut [u32]> = if slot.rgb.is_empty() {
             (0..g.h).map(|_| <&mut [u32]>::default()).collect()
         } else {
@@ -833,7 +851,8 @@ pub struct CpuStacker {
 
 impl CpuStacker {
     pub fn new(config: &StackConfig) -> Self {
-        let narrow = config.focus.max_iqm(config.format.max_value()) < u16::MAX as u64;
+        let narrow = config.measure == FocusMeasure::Iqm
+            && config.focus.max_iqm(config.format.max_value()) < u16::MAX as u64;
         let inner = match (config.format, narrow) {
             (PixelFormat::Gray8, true) => Inner::Gray8Narrow(Engine::new(config)),
             (PixelFormat::Gray8, false) => Inner::Gray8Wide(Engine::new(config)),
@@ -871,12 +890,12 @@ impl SweepEngine for CpuStacker {
         let w = self.config.width as usize;
         match (&mut self.inner, frame.pixels()) {
             (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => {
-                e.push_with(plane, nb, copy_gray(s, w))
+                e.push_with(&frame, plane, nb, copy_gray(s, w))
             }
-            (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => e.push_with(plane, nb, copy_gray(s, w)),
-            (Inner::Gray16(e), PixelSlice::Gray16(s)) => e.push_with(plane, nb, copy_gray(s, w)),
-            (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => e.push_with(plane, nb, copy_rgb(s, w)),
-            (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => e.push_with(plane, nb, copy_rgb(s, w)),
+            (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => e.push_with(&frame, plane, nb, copy_gray(s, w)),
+            (Inner::Gray16(e), PixelSlice::Gray16(s)) => e.push_with(&frame, plane, nb, copy_gray(s, w)),
+            (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => e.push_with(&frame, plane, nb, copy_rgb(s, w)),
+            (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => e.push_with(&frame, plane, nb, copy_rgb(s, w)),
             _ => {
                 return Err(crate::error::Error::FormatMismatch {
                     want: self.config.format,

@@ -17,7 +17,7 @@ pub mod reference;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::focus::FocusParams;
+use crate::focus::{FocusMeasure, FocusParams};
 use crate::frame::{Frame, FrameView, PixelFormat};
 
 /// Most planes one sweep can have (the plane index map is u16).
@@ -37,6 +37,9 @@ pub struct StackConfig {
     /// SWING, the focal range of the sweep in µm (paper B §2.1).
     pub swing_um: f32,
     pub focus: FocusParams,
+    /// The focus measure selected by (paper A's IQM unless set).
+    #[serde(default)]
+    pub measure: FocusMeasure,
 }
 
 impl StackConfig {
@@ -49,7 +52,13 @@ impl StackConfig {
             planes,
             swing_um: planes as f32,
             focus: FocusParams::default(),
+            measure: FocusMeasure::Iqm,
         }
+    }
+
+    pub fn with_measure(mut self, measure: FocusMeasure) -> Self {
+        self.measure = measure;
+        self
     }
 
     pub fn with_swing(mut self, swing_um: f32) -> Self {
@@ -98,7 +107,7 @@ impl StackConfig {
             .checked_mul(self.height as usize)
             .and_then(|n| n.checked_mul(16))
             .ok_or_else(|| Error::InvalidParameter("frame size overflows memory".into()))?;
-        self.focus.validate(self.format)
+        self.measure.validate(&self.focus, self.format)
     }
 
     /// The parameters the shaders and their CPU twins share.
@@ -111,7 +120,7 @@ impl StackConfig {
             dispersion_radius: self.focus.dispersion_radius,
             area_radius: self.focus.area_radius,
             plane_um: self.plane_um(),
-            _pad: 0,
+            measure: self.measure.code(),
         }
     }
 }
@@ -130,7 +139,8 @@ pub struct SweepParams {
     pub area_radius: u32,
     /// d = SWING / N in µm.
     pub plane_um: f32,
-    pub _pad: u32,
+    /// [`FocusMeasure::code`].
+    pub measure: u32,
 }
 const _: () = assert!(std::mem::size_of::<SweepParams>() == 32);
 
@@ -311,6 +321,13 @@ impl Stacker {
                 let ctx = Arc::new(crate::gpu::GpuContext::new()?);
                 Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())
             }
+            Backend::Auto if config.measure != FocusMeasure::Iqm => Ok(Self::cpu_with_reason(
+                config,
+                &format!(
+                    "auto: the {} measure runs on the CPU backend only",
+                    config.measure.name()
+                ),
+            )),
             Backend::Auto => match crate::gpu::auto_adapter() {
                 crate::gpu::AutoPick::Hardware(ctx) => {
                     let mut s =
@@ -344,6 +361,12 @@ impl Stacker {
         options: crate::gpu::GpuOptions,
     ) -> Result<Self> {
         config.validate()?;
+        if config.measure != FocusMeasure::Iqm {
+            return Err(Error::InvalidParameter(format!(
+                "the {} measure is not available on the GPU backend yet (use --backend cpu)",
+                config.measure.name()
+            )));
+        }
         let adapter = ctx.adapter_name();
         let engine = Box::new(crate::gpu::GpuStacker::new(ctx, &config, options)?);
         Ok(Self::from_engine(

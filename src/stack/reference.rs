@@ -4,7 +4,7 @@
 
 use super::{finalize_pixel, StackConfig, StackResult};
 use crate::error::{Error, Result};
-use crate::focus::iqm_map_reference;
+use crate::focus::measure_reference;
 use crate::frame::{Frame, FrameView, PixelSlice, Pixels};
 
 /// Stacks `frames[k]` = the frame at plane k, all N planes present.
@@ -33,9 +33,15 @@ pub fn stack_reference(config: &StackConfig, frames: &[FrameView<'_>]) -> Result
             });
         }
     }
+    let (w, h) = (config.width, config.height);
     let maps: Vec<Vec<u32>> = frames
         .iter()
-        .map(|f| iqm_map_reference(f, &config.focus))
+        .map(|f| {
+            (0..h)
+                .flat_map(|y| (0..w).map(move |x| (x, y)))
+                .map(|(x, y)| measure_reference(f, config.measure, &config.focus, x, y))
+                .collect()
+        })
         .collect();
     let n = config.pixels();
     let p = config.sweep_params();

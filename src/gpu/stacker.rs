@@ -1,0 +1,535 @@
+//! [`GpuStacker`]: pipelines, buffers and bind groups made once in `new` and
+//! reused by every sweep; each push uploads one frame and computes its IQM,
+//! every [`BATCH`] pushes one selection pass folds the batch into the state,
+//! and `finish` finalises, reads back once and clears the state on the device.
+
+use std::num::NonZeroU64;
+use std::sync::{mpsc, Arc};
+
+use super::layout::*;
+use super::{GpuContext, GpuOptions};
+use crate::error::{Error, Result};
+use crate::frame::FrameView;
+use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine, SweepParams};
+
+const IQM_WGSL: &str = include_str!("../../shaders/iqm.wgsl");
+const SELECT_WGSL: &str = include_str!("../../shaders/select.wgsl");
+const FINALIZE_WGSL: &str = include_str!("../../shaders/finalize.wgsl");
+
+/// Pushes that may be queued on the device before `push` waits for the oldest.
+const IN_FLIGHT: usize = BATCH;
+
+/// Invocations per workgroup (x) in all three shaders.
+const WORKGROUP: u32 = 64;
+
+/// `iqm.wgsl` with its window arrays sized for this sweep. WGSL cannot size a
+/// private array by an override, and arrays sized for the largest radii make
+/// lavapipe compile the kernel ~4x slower, so the five `const MAX_*` lines
+/// (written for the largest radii, which tests/shaders.rs validates) are
+/// rewritten to the sizes these radii use.
+fn iqm_source(p: &SweepParams) -> String {
+    let (r, a) = (p.dispersion_radius as i32, p.area_radius as i32);
+    let bpp = match p.format {
+        0 => 1,
+        1 => 2,
+        _ => 3,
+    };
+    let (kmin, kmax) = ((-bpp * (a + r)) >> 2, (bpp * (4 + a + r) - 1) >> 2);
+    let sizes = [
+        ("MAX_WR", 2 * r + 1),
+        ("MAX_WC", 4 + 2 * (a + r)),
+        ("MAX_DC", 4 + 2 * a),
+        ("MAX_WORDS", kmax - kmin + 1),
+        ("MAX_RING", 2 * a + 1),
+    ];
+    let mut src = String::with_capacity(IQM_WGSL.len());
+    for line in IQM_WGSL.lines() {
+        let size = sizes
+            .iter()
+            .find(|(name, _)| line.starts_with(&format!("const {name}: u32 = ")));
+        match size {
+            Some((name, v)) => src.push_str(&format!("const {name}: u32 = {v}u;")),
+            None => src.push_str(line),
+        }
+        src.push('\n');
+    }
+    src
+}
+
+/// Runs `f` inside error scopes and turns any wgpu error it caused into
+/// [`Error::Gpu`].
+fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
+    let t = f();
+    let errors = [internal.pop(), validation.pop(), oom.pop()];
+    for e in errors {
+        if let Some(e) = pollster::block_on(e) {
+            return Err(Error::Gpu(format!("{what}: {e}")));
+        }
+    }
+    Ok(t)
+}
+
+fn whole(b: &wgpu::Buffer) -> wgpu::BindingResource<'_> {
+    b.as_entire_binding()
+}
+
+fn part(b: &wgpu::Buffer, offset: u64, size: u64) -> wgpu::BindingResource<'_> {
+    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+        buffer: b,
+        offset,
+        size: NonZeroU64::new(size),
+    })
+}
+
+/// One band's buffers and bind groups.
+struct GpuBand {
+    params: BandParams,
+    frames: wgpu::Buffer,
+    state: wgpu::Buffer,
+    out: wgpu::Buffer,
+    /// One per frame slot.
+    iqm_groups: Vec<wgpu::BindGroup>,
+    select_group: wgpu::BindGroup,
+    finalize_group: wgpu::BindGroup,
+}
+
+/// The GPU sweep engine (see the module docs of [`crate::gpu`]).
+///
+/// Integer outputs (index, HEIGHT, peak, AIF) are bit-exact with the CPU
+/// path. `depth_um` and `confidence` use the same f32 formulas, `fast_ln`
+/// included (on lavapipe they come out bit-identical), but a device may round
+/// a division or fuse a multiply-add differently, so the stated tolerance is
+/// `|Δdepth| ≤ 1e-3·d` µm (d = SWING/N) and `|Δconfidence| ≤ 1e-5`; where the
+/// 3-point fit is ill-conditioned (its denominator `ln l − 2 ln c + ln r`
+/// within rounding of 0) the offset may differ by up to the ±½-plane clamp.
+pub struct GpuStacker {
+    ctx: Arc<GpuContext>,
+    plan: Plan,
+    swing_um: f32,
+    iqm: wgpu::ComputePipeline,
+    select: wgpu::ComputePipeline,
+    finalize: wgpu::ComputePipeline,
+    bands: Vec<GpuBand>,
+    batch_buf: wgpu::Buffer,
+    batch: BatchParams,
+    staging: wgpu::Buffer,
+    /// Host copy of a band's frame rows when they need padding.
+    scratch: Vec<u8>,
+    in_flight: std::collections::VecDeque<wgpu::SubmissionIndex>,
+}
+
+impl GpuStacker {
+    pub fn new(ctx: Arc<GpuContext>, config: &StackConfig, options: GpuOptions) -> Result<Self> {
+        config.validate()?;
+        let l = &ctx.limits;
+        let mut max_binding = l
+            .max_storage_buffer_binding_size
+            .min(l.max_buffer_size)
+            .min(u32::MAX as u64);
+        if let Some(m) = options.max_binding_bytes {
+            max_binding = max_binding.min(m);
+        }
+        let limits = PlanLimits {
+            max_binding,
+            max_buffer: l.max_buffer_size,
+            offset_align: l.min_storage_buffer_offset_alignment,
+            max_workgroups: l.max_compute_workgroups_per_dimension,
+            // Long column walks on CPU adapters (few, long invocations), short
+            // ones on GPUs (many invocations).
+            seg_rows: if ctx.is_software() {
+                config.height.div_ceil(8).max(32)
+            } else {
+                16
+            },
+        };
+        let plan = Plan::new(config, &limits)?;
+        let groups_x = plan.bands[0].stride.div_ceil(4 * WORKGROUP);
+        if groups_x > limits.max_workgroups {
+            return Err(Error::DeviceLimit {
+                what: format!("a {}-pixel-wide frame", config.width),
+                bytes: config.width as u64,
+                limit: limits.max_workgroups as u64 * 4 * WORKGROUP as u64,
+            });
+        }
+        let device = ctx.device.clone();
+        scoped(&device, "creating the GPU stacker", || {
+            Self::build(ctx, config, plan)
+        })
+    }
+
+    /// Bands of rows the frame is cut into (1 unless a binding limit forces more).
+    pub fn band_count(&self) -> usize {
+        self.bands.len()
+    }
+
+    /// Pipelines, buffers and bind groups, all made once.
+    fn build(ctx: Arc<GpuContext>, config: &StackConfig, plan: Plan) -> Self {
+        let (device, queue) = (&ctx.device, &ctx.queue);
+        let sweep = plan.sweep;
+        let narrow = if plan.narrow { 1.0 } else { 0.0 };
+        let iqm_constants = [
+            ("R", sweep.dispersion_radius as f64),
+            ("A", sweep.area_radius as f64),
+            ("FORMAT", config.format.code() as f64),
+            ("NARROW", narrow),
+        ];
+        let pipeline = |name: &str, src: &str, constants: &[(&str, f64)]| {
+            // Bounds checks stay on; only the loop-bounding counter wgpu adds
+            // to every loop is dropped: it hides the constant trip counts, so
+            // nothing unrolls and lavapipe runs the IQM kernel ~10x slower.
+            let mut checks = wgpu::ShaderRuntimeChecks::checked();
+            checks.force_loop_bounding = false;
+            let desc = wgpu::ShaderModuleDescriptor {
+                label: Some(name),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            };
+            // SAFETY: every loop in the three shaders runs a number of times
+            // bounded by constants or uniforms (radii, rows, batch size), so
+            // none can run forever, which is all that loop bounding guards.
+            let module = unsafe { device.create_shader_module_trusted(desc, checks) };
+            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(name),
+                layout: None,
+                module: &module,
+                entry_point: Some("main"),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            })
+        };
+        let iqm = pipeline("iqm", &iqm_source(&sweep), &iqm_constants);
+        let select = pipeline("select", SELECT_WGSL, &[("NARROW", narrow)]);
+        let finalize = pipeline("finalize", FINALIZE_WGSL, &[]);
+
+        let buffer = |label: &str, size: u64, usage: wgpu::BufferUsages| {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: size.max(16),
+                usage,
+                mapped_at_creation: false,
+            })
+        };
+        let uniform = wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST;
+        let storage = wgpu::BufferUsages::STORAGE;
+        let sweep_buf = buffer("sweep", 32, uniform);
+        queue.write_buffer(&sweep_buf, 0, bytemuck::bytes_of(&sweep));
+        let batch_buf = buffer("batch", std::mem::size_of::<BatchParams>() as u64, uniform);
+        let staging = buffer(
+            "readback",
+            plan.readback_bytes(),
+            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        );
+        let group = |pipe: &wgpu::ComputePipeline, res: &[wgpu::BindingResource<'_>]| {
+            let entries: Vec<_> = res
+                .iter()
+                .enumerate()
+                .map(|(i, r)| wgpu::BindGroupEntry {
+                    binding: i as u32,
+                    resource: r.clone(),
+                })
+                .collect();
+            device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: None,
+                layout: &pipe.get_bind_group_layout(0),
+                entries: &entries,
+            })
+        };
+        let bands = plan
+            .bands
+            .iter()
+            .map(|&params| {
+                let s = plan.sizes(&params);
+                let band_buf = buffer("band", 32, uniform);
+                queue.write_buffer(&band_buf, 0, bytemuck::bytes_of(&params));
+                let frames = buffer("frames", s.frames, storage | wgpu::BufferUsages::COPY_DST);
+                let iqm_buf = buffer("iqm", s.iqm, storage);
+                let state = buffer("state", s.state, storage | wgpu::BufferUsages::COPY_DST);
+                let out = buffer("out", s.out, storage | wgpu::BufferUsages::COPY_SRC);
+                let (slot_bytes, iqm_bytes) =
+                    (params.slot_words as u64 * 4, params.iqm_words as u64 * 4);
+                let iqm_groups = (0..BATCH as u64)
+                    .map(|k| {
+                        group(
+                            &iqm,
+                            &[
+                                whole(&sweep_buf),
+                                whole(&band_buf),
+                                part(&frames, k * slot_bytes, slot_bytes),
+                                part(&iqm_buf, k * iqm_bytes, iqm_bytes),
+                            ],
+                        )
+                    })
+                    .collect();
+                let select_group = group(
+                    &select,
+                    &[
+                        whole(&sweep_buf),
+                        whole(&band_buf),
+                        whole(&batch_buf),
+                        whole(&frames),
+                        whole(&iqm_buf),
+                        whole(&state),
+                    ],
+                );
+                let finalize_group = group(
+                    &finalize,
+                    &[
+                        whole(&sweep_buf),
+                        whole(&band_buf),
+                        whole(&state),
+                        whole(&out),
+                    ],
+                );
+                GpuBand {
+                    params,
+                    frames,
+                    state,
+                    out,
+                    iqm_groups,
+                    select_group,
+                    finalize_group,
+                }
+            })
+            .collect();
+        GpuStacker {
+            swing_um: config.swing_um,
+            iqm,
+            select,
+            finalize,
+            bands,
+            batch_buf,
+            batch: BatchParams::default(),
+            staging,
+            scratch: Vec::new(),
+            in_flight: Default::default(),
+            plan,
+            ctx,
+        }
+    }
+
+    /// Records the selection pass over the pending batch.
+    fn record_select(&mut self, pass: &mut wgpu::ComputePass<'_>) {
+        self.ctx
+            .queue
+            .write_buffer(&self.batch_buf, 0, bytemuck::bytes_of(&self.batch));
+        pass.set_pipeline(&self.select);
+        for b in &self.bands {
+            pass.set_bind_group(0, &b.select_group, &[]);
+            pass.dispatch_workgroups(b.params.stride.div_ceil(4 * WORKGROUP), b.params.rows, 1);
+        }
+        self.batch.count = 0;
+    }
+
+    fn push_inner(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) {
+        let (device, queue) = (&self.ctx.device, &self.ctx.queue);
+        let slot = self.batch.count;
+        for b in &self.bands {
+            let offset = slot as u64 * b.params.slot_words as u64 * 4;
+            let size = self.plan.frame_bytes(&b.params) as usize;
+            match self.plan.band_bytes(&b.params, frame) {
+                Some(bytes) => queue.write_buffer(&b.frames, offset, bytes),
+                None => {
+                    self.scratch.resize(size, 0);
+                    self.plan.pack_band(&b.params, frame, &mut self.scratch);
+                    queue.write_buffer(&b.frames, offset, &self.scratch);
+                }
+            }
+        }
+        self.batch.frames[slot as usize] = PushParams {
+            plane,
+            inv_plane: 0xFFFF - plane,
+            neighbour: neighbour as u32,
+            slot,
+        };
+        self.batch.count += 1;
+        let mut enc = device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.iqm);
+            for b in &self.bands {
+                let p = &b.params;
+                pass.set_bind_group(0, &b.iqm_groups[slot as usize], &[]);
+                pass.dispatch_workgroups(
+                    p.stride.div_ceil(4 * WORKGROUP),
+                    p.rows.div_ceil(p.seg_rows),
+                    1,
+                );
+            }
+            if self.batch.count as usize == BATCH {
+                self.record_select(&mut pass);
+            }
+        }
+        let index = self.ctx.queue.submit([enc.finish()]);
+        // Back-pressure: a bounded number of pushes in flight.
+        self.in_flight.push_back(index);
+        if self.in_flight.len() > IN_FLIGHT {
+            let oldest = self.in_flight.pop_front();
+            let _ = self.ctx.device.poll(wgpu::PollType::Wait {
+                submission_index: oldest,
+                timeout: None,
+            });
+        }
+    }
+
+    fn finish_inner(&mut self) -> wgpu::SubmissionIndex {
+        let device = &self.ctx.device;
+        let mut enc = device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            if self.batch.count > 0 {
+                self.record_select(&mut pass);
+            }
+            pass.set_pipeline(&self.finalize);
+            for b in &self.bands {
+                pass.set_bind_group(0, &b.finalize_group, &[]);
+                pass.dispatch_workgroups(b.params.stride.div_ceil(4 * WORKGROUP), b.params.rows, 1);
+            }
+        }
+        let mut offset = 0;
+        for b in &self.bands {
+            let size = Plan::out_bytes(&b.params);
+            enc.copy_buffer_to_buffer(&b.out, 0, &self.staging, offset, size);
+            offset += size;
+            // The next sweep starts from zero keys and sums.
+            let reset = RESET_FIELDS as u64 * b.params.quads() as u64 * 16;
+            enc.clear_buffer(&b.state, 0, Some(reset));
+        }
+        self.ctx.queue.submit([enc.finish()])
+    }
+
+    /// Maps the readback buffer once and unpacks it.
+    fn read_back(
+        &mut self,
+        index: wgpu::SubmissionIndex,
+        planes_pushed: u32,
+    ) -> Result<StackResult> {
+        let slice = self.staging.slice(..);
+        let (tx, rx) = mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.ctx
+            .device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: None,
+            })
+            .map_err(|e| Error::Gpu(format!("waiting for the sweep: {e}")))?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("readback callback was dropped".into()))?
+            .map_err(|e| Error::Gpu(format!("mapping the readback buffer: {e}")))?;
+        let result = match slice.get_mapped_range() {
+            Ok(view) => {
+                let bytes = &view[..self.plan.readback_bytes() as usize];
+
+                match bytemuck::try_cast_slice::<u8, u32>(bytes) {
+                    Ok(words) => self.plan.unpack(words, self.swing_um, planes_pushed),
+                    Err(_) => {
+                        let words: Vec<u32> = bytemuck::pod_collect_to_vec(bytes);
+                        self.plan.unpack(&words, self.swing_um, planes_pushed)
+                    }
+                }
+            }
+            Err(e) => Err(Error::Gpu(format!("reading the readback buffer: {e}"))),
+        };
+        self.staging.unmap();
+        result
+    }
+}
+
+impl SweepEngine for GpuStacker {
+    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()> {
+        let ctx = self.ctx.clone();
+        scoped(&ctx.device, "pushing a frame", || {
+            self.push_inner(frame, plane, neighbour)
+        })
+    }
+
+    fn finish(&mut self, planes_pushed: u32) -> Result<StackResult> {
+        let ctx = self.ctx.clone();
+        let index = scoped(&ctx.device, "finishing a sweep", || self.finish_inner())?;
+        self.in_flight.clear();
+        scoped(&ctx.device, "reading a sweep back", || {
+            self.read_back(index, planes_pushed)
+        })?
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::focus::FocusParams;
+    use crate::frame::PixelFormat;
+
+    #[test]
+    fn shader_constants_match_the_host() {
+        assert!(SELECT_WGSL.contains(&format!("const BATCH: u32 = {BATCH}u;")));
+        for (name, v) in [
+            ("F_BEST_IQM", F_BEST_IQM),
+            ("F_BEST_INV", F_BEST_INV),
+            ("F_SUM_LO", F_SUM_LO),
+            ("F_SUM_HI", F_SUM_HI),
+            ("F_AIF", F_AIF),
+            ("F_LEFT", F_LEFT),
+            ("F_RIGHT", F_RIGHT),
+        ] {
+            let line = format!("const {name}: u32 = {v}u;");
+            assert!(
+                SELECT_WGSL.contains(&line) && FINALIZE_WGSL.contains(&line),
+                "{line}"
+            );
+        }
+        assert!(SELECT_WGSL.contains(&format!("const F_PREV: u32 = {F_PREV}u;")));
+        for (name, v) in [
+            ("O_META", O_META),
+            ("O_PEAK", O_PEAK),
+            ("O_DEPTH", O_DEPTH),
+            ("O_CONF", O_CONF),
+            ("O_AIF", O_AIF),
+        ] {
+            assert!(
+                FINALIZE_WGSL.contains(&format!("const {name}: u32 = {v}u;")),
+                "{name}"
+            );
+        }
+    }
+
+    #[test]
+    fn sized_iqm_source_validates() {
+        for (r, a, format) in [
+            (1, 2, PixelFormat::Gray8),
+            (1, 0, PixelFormat::Gray16),
+            (2, 4, PixelFormat::Rgb8),
+            (8, 16, PixelFormat::Rgb8),
+        ] {
+            let focus = FocusParams {
+                dispersion_radius: r,
+                area_radius: a,
+            };
+            let config = StackConfig::new(9, 9, format, 3).with_focus(focus);
+            let src = iqm_source(&config.sweep_params());
+            let module = naga::front::wgsl::parse_str(&src).unwrap();
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                naga::valid::Capabilities::empty(),
+            )
+            .validate(&module)
+            .unwrap();
+        }
+        let src = iqm_source(&StackConfig::new(9, 9, PixelFormat::Gray8, 3).sweep_params());
+        for line in [
+            "const MAX_WR: u32 = 3u;",
+            "const MAX_WC: u32 = 10u;",
+            "const MAX_DC: u32 = 8u;",
+            "const MAX_WORDS: u32 = 3u;",
+            "const MAX_RING: u32 = 5u;",
+        ] {
+            assert!(src.lines().any(|l| l == line), "{line}");
+        }
+    }
+}

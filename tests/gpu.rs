@@ -1,0 +1,377 @@
+//! The GPU path against the CPU path: integers (index, HEIGHT, peak, AIF) bit
+//! for bit, `depth_um` and `confidence` within the tolerance documented on
+//! [`allfocus::gpu::GpuStacker`]. One shared GpuContext per test binary; with
+//! no adapter every test prints a SKIP line and passes, unless
+//! `ALLFOCUS_REQUIRE_GPU=1` makes a missing adapter fail.
+
+use std::sync::{Arc, OnceLock};
+
+use allfocus::focus::iqm_reference;
+use allfocus::gpu::{GpuContext, GpuOptions, GpuStacker};
+use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker};
+use proptest::prelude::*;
+
+fn ctx() -> Option<Arc<GpuContext>> {
+    static CTX: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
+    let ctx = CTX.get_or_init(|| GpuContext::new().map(Arc::new).map_err(|e| e.to_string()));
+    match ctx {
+        Ok(c) => Some(c.clone()),
+        Err(e) if std::env::var("ALLFOCUS_REQUIRE_GPU").is_ok_and(|v| v == "1") => {
+            panic!("ALLFOCUS_REQUIRE_GPU=1 but no GPU adapter: {e}")
+        }
+        Err(e) => {
+            println!("SKIP: no GPU adapter (set ALLFOCUS_REQUIRE_GPU=1 to fail instead): {e}");
+            None
+        }
+    }
+}
+
+/// A small deterministic generator (tests must not depend on the clock).
+struct Lcg(u64);
+
+impl Lcg {
+    fn next(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 33) as u32
+    }
+}
+
+/// Random frames with flat patches (ties everywhere) and few grey levels
+/// (frequent equal IQMs across planes), or full-range noise.
+fn frames(w: u32, h: u32, format: PixelFormat, n: usize, seed: u64, levels: u32) -> Vec<Frame> {
+    let mut rng = Lcg(seed);
+    let len = (w * h) as usize * format.channels();
+    let max = format.max_value();
+    (0..n)
+        .map(|_| {
+            let flat = rng.next().is_multiple_of(3);
+            let step = (max / levels.max(1)).max(1);
+            let v: Vec<u32> = (0..len)
+                .map(|i| {
+                    let x = (i / format.channels()) as u32 % w;
+                    if flat && x < w / 2 {
+                        step
+                    } else {
+                        (rng.next() % (levels + 1)) * step
+                    }
+                })
+                .collect();
+            match format {
+                PixelFormat::Gray8 => Frame::gray8(w, h, v.iter().map(|&x| x as u8).collect()),
+                PixelFormat::Rgb8 => Frame::rgb8(w, h, v.iter().map(|&x| x as u8).collect()),
+                PixelFormat::Gray16 => Frame::gray16(w, h, v.iter().map(|&x| x as u16).collect()),
+            }
+            .unwrap()
+        })
+        .collect()
+}
+
+fn sweep(s: &mut Stacker, frames: &[Frame], order: &[usize]) -> StackResult {
+    for &k in order {
+        s.push(&frames[k], k).unwrap();
+    }
+    s.finish().unwrap()
+}
+
+/// Whether the 3-point fit of pixel i at plane k is ill-conditioned: its
+/// denominator `ln l − 2 ln c + ln r` is within rounding of its terms, so a
+/// device rounding a multiply-add or a division differently may move the
+/// offset anywhere in ±½ plane.
+fn ill_conditioned(config: &StackConfig, frames: &[Frame], k: usize, i: usize) -> bool {
+    if k == 0 || k + 1 >= frames.len() {
+        return false;
+    }
+    let (x, y) = (
+        (i % config.width as usize) as u32,
+        (i / config.width as usize) as u32,
+    );
+    let v = |k: usize| iqm_reference(&frames[k].view(), &config.focus, x, y) as f32;
+    let (l, c, r) = (v(k - 1), v(k), v(k + 1));
+    let (terms, den) = if l > 0.0 && c > 0.0 && r > 0.0 {
+        let (ll, lc, lr) = (l.ln(), c.ln(), r.ln());
+        (ll.abs() + 2.0 * lc.abs() + lr.abs(), ll - 2.0 * lc + lr)
+    } else {
+        (l + 2.0 * c + r, l - 2.0 * c + r)
+    };
+    den.abs() <= 64.0 * f32::EPSILON * terms
+}
+
+/// Integers exactly; `depth_um` within 1e-3·d (½ plane more where the fit is
+/// ill-conditioned) and `confidence` within 1e-5. The error names the first
+/// differing pixels.
+fn compare(
+    gpu: &StackResult,
+    cpu: &StackResult,
+    config: &StackConfig,
+    frames: &[Frame],
+) -> Result<(), String> {
+    let plane_um = config.plane_um();
+    let w = cpu.width as usize;
+    let mut bad = Vec::new();
+    let mut note = |what: &str, i: usize, g: String, c: String| {
+        if bad.len() < 8 {
+            bad.push(format!(
+                "  {what} at (x={}, y={}): gpu {g}, cpu {c}",
+                i % w,
+                i / w
+            ));
+        }
+    };
+    for i in 0..cpu.index.len() {
+        if gpu.index[i] != cpu.index[i] {
+            note(
+                "index",
+                i,
+                gpu.index[i].to_string(),
+                cpu.index[i].to_string(),
+            );
+        }
+        if gpu.height_map[i] != cpu.height_map[i] {
+            note(
+                "HEIGHT",
+                i,
+                gpu.height_map[i].to_string(),
+                cpu.height_map[i].to_string(),
+            );
+        }
+        if gpu.peak[i] != cpu.peak[i] {
+            note("peak", i, gpu.peak[i].to_string(), cpu.peak[i].to_string());
+        }
+        let (gd, cd) = (gpu.depth_um[i], cpu.depth_um[i]);
+        let d_err = (gd - cd).abs();
+        if d_err > 1e-3 * plane_um
+            && !(d_err <= 0.501 * plane_um
+                && ill_conditioned(config, frames, cpu.index[i] as usize, i))
+        {
+            note("depth_um", i, gd.to_string(), cd.to_string());
+        }
+        let (gc, cc) = (gpu.confidence[i], cpu.confidence[i]);
+        if (gc - cc).abs() > 1e-5 {
+            note("confidence", i, gc.to_string(), cc.to_string());
+        }
+    }
+    if gpu.aif != cpu.aif {
+        let (g, c) = (gpu.aif.view(), cpu.aif.view());
+        if let Some(i) = (0..cpu.index.len()).find(|&i| g.focus_value(i) != c.focus_value(i)) {
+            note(
+                "AIF",
+                i,
+                format!("{:?}", g.focus_value(i)),
+                format!("{:?}", c.focus_value(i)),
+            );
+        } else {
+            bad.push("  AIF differs (a colour channel)".into());
+        }
+    }
+    if bad.is_empty() {
+        Ok(())
+    } else {
+        Err(format!(
+            "GPU != CPU ({}x{}):\n{}",
+            cpu.width,
+            cpu.height,
+            bad.join("\n")
+        ))
+    }
+}
+
+fn check(
+    ctx: &Arc<GpuContext>,
+    config: StackConfig,
+    frames: &[Frame],
+    order: &[usize],
+    options: GpuOptions,
+) -> Result<(), String> {
+    let mut gpu = Stacker::with_gpu(config, ctx.clone(), options).map_err(|e| e.to_string())?;
+    let mut cpu = Stacker::new(config, Backend::Cpu).unwrap();
+    let g = sweep(&mut gpu, frames, order);
+    let c = sweep(&mut cpu, frames, order);
+    compare(&g, &c, &config, frames)
+}
+
+fn orders(n: usize, seed: u64) -> [Vec<usize>; 3] {
+    let up: Vec<usize> = (0..n).collect();
+    let down: Vec<usize> = (0..n).rev().collect();
+    let mut shuffled = up.clone();
+    let mut rng = Lcg(seed);
+    for i in (1..n).rev() {
+        shuffled.swap(i, rng.next() as usize % (i + 1));
+    }
+    [up, down, shuffled]
+}
+
+fn format_of(i: u8) -> PixelFormat {
+    [PixelFormat::Gray8, PixelFormat::Gray16, PixelFormat::Rgb8][i as usize % 3]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
+
+    /// Random stacks: sizes 1×1 to 200×150, N up to 64, all formats, radii
+    /// including a = 0 and the wide lanes, in all three push orders.
+    #[test]
+    fn gpu_equals_cpu(
+        w in 1u32..=200,
+        h in 1u32..=150,
+        fmt in 0u8..3,
+        n in 1usize..=64,
+        r in 1u32..=2,
+        a in 0u32..=4,
+        levels in prop::sample::select(vec![1u32, 3, 255]),
+        seed in any::<u64>(),
+    ) {
+        let Some(ctx) = ctx() else { return Ok(()) };
+        // Keep lavapipe's work per case modest.
+        let n = n.min((400_000 / (w * h) as usize).max(1));
+        let format = format_of(fmt);
+        let focus = FocusParams { dispersion_radius: r, area_radius: a };
+        let config = StackConfig::new(w, h, format, n).with_focus(focus).with_swing(37.5);
+        prop_assume!(config.validate().is_ok());
+        let fr = frames(w, h, format, n, seed, levels);
+        for order in orders(n, seed) {
+            if let Err(e) = check(&ctx, config, &fr, &order, GpuOptions::default()) {
+                prop_assert!(false, "{format:?} r={r} a={a} N={n} order {:?}..: {e}", &order[..order.len().min(4)]);
+            }
+        }
+    }
+}
+
+#[test]
+fn fixed_cases_cover_every_format_and_lane() {
+    let Some(ctx) = ctx() else { return };
+    let cases = [
+        (1, 1, PixelFormat::Gray8, 1, 2, 1),
+        (1, 1, PixelFormat::Rgb8, 1, 0, 3),
+        (7, 3, PixelFormat::Gray16, 1, 2, 5),
+        (37, 23, PixelFormat::Gray8, 2, 4, 9),
+        (64, 48, PixelFormat::Gray8, 1, 2, 30),
+        (33, 17, PixelFormat::Rgb8, 2, 4, 17),
+        (50, 40, PixelFormat::Gray16, 3, 3, 12),
+        (3, 60, PixelFormat::Rgb8, 1, 1, 64),
+    ];
+    for (i, &(w, h, format, r, a, n)) in cases.iter().enumerate() {
+        let focus = FocusParams {
+            dispersion_radius: r,
+            area_radius: a,
+        };
+        let config = StackConfig::new(w, h, format, n).with_focus(focus);
+        for levels in [1, 2, 255] {
+            let fr = frames(w, h, format, n, i as u64 * 31 + levels as u64, levels);
+            for order in orders(n, i as u64) {
+                check(&ctx, config, &fr, &order, GpuOptions::default())
+                    .unwrap_or_else(|e| panic!("case {i} levels {levels}: {e}"));
+            }
+        }
+    }
+}
+
+#[test]
+fn banded_path_equals_unbanded() {
+    let Some(ctx) = ctx() else { return };
+    for (w, h, format, r, a) in [
+        (45, 70, PixelFormat::Gray8, 1, 2),
+        (30, 41, PixelFormat::Rgb8, 2, 4),
+        (21, 33, PixelFormat::Gray16, 1, 0),
+    ] {
+        let focus = FocusParams {
+            dispersion_radius: r,
+            area_radius: a,
+        };
+        let config = StackConfig::new(w, h, format, 11).with_focus(focus);
+        let fr = frames(w, h, format, 11, w as u64, 4);
+        let order: Vec<usize> = (0..11).collect();
+        let mut whole = Stacker::with_gpu(config, ctx.clone(), GpuOptions::default()).unwrap();
+        let want = sweep(&mut whole, &fr, &order);
+        // A binding this small holds a few rows: several bands, each with a halo.
+        let tiny = GpuOptions {
+            max_binding_bytes: Some(24 * 1024),
+        };
+        let bands = GpuStacker::new(ctx.clone(), &config, tiny)
+            .unwrap()
+            .band_count();
+        assert!(bands >= 3, "{format:?} {w}x{h}: {bands} bands");
+        let mut banded = Stacker::with_gpu(config, ctx.clone(), tiny).unwrap();
+        let got = sweep(&mut banded, &fr, &order);
+        assert_eq!(got, want, "{format:?} {w}x{h}");
+        check(&ctx, config, &fr, &order, tiny).unwrap();
+    }
+    // One row that cannot fit is a DeviceLimit error, not a panic.
+    let config = StackConfig::new(4000, 4, PixelFormat::Gray8, 3);
+    let err = Stacker::with_gpu(
+        config,
+        ctx,
+        GpuOptions {
+            max_binding_bytes: Some(1024),
+        },
+    )
+    .err()
+    .expect("a 1 KiB binding cannot hold a 4000-pixel row");
+    assert!(matches!(err, allfocus::Error::DeviceLimit { .. }), "{err}");
+}
+
+#[test]
+fn consecutive_sweeps_equal_fresh_stackers() {
+    let Some(ctx) = ctx() else { return };
+    let config = StackConfig::new(61, 29, PixelFormat::Gray8, 20);
+    let a = frames(61, 29, PixelFormat::Gray8, 20, 5, 7);
+    let b = frames(61, 29, PixelFormat::Gray8, 20, 6, 255);
+    let [up, down, shuffled] = orders(20, 3);
+    let mut reused = Stacker::with_gpu(config, ctx.clone(), GpuOptions::default()).unwrap();
+    for (fr, order) in [(&a, &up), (&b, &down), (&a, &shuffled), (&b, &up)] {
+        let got = sweep(&mut reused, fr, order);
+        let mut fresh = Stacker::with_gpu(config, ctx.clone(), GpuOptions::default()).unwrap();
+        assert_eq!(got, sweep(&mut fresh, fr, order));
+    }
+    // A partial sweep: planes never pushed do not compete.
+    let got = sweep(&mut reused, &a, &[3, 4, 5, 9]);
+    let mut cpu = Stacker::new(config, Backend::Cpu).unwrap();
+    compare(&got, &sweep(&mut cpu, &a, &[3, 4, 5, 9]), &config, &a).unwrap();
+}
+
+#[test]
+fn context_from_a_callers_device() {
+    if ctx().is_none() {
+        return;
+    }
+    // Open a second device the way an application would, and hand it in.
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+    let instance = wgpu::Instance::new(desc);
+    let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+        force_fallback_adapter: false,
+        ..Default::default()
+    }))
+    .expect("an adapter exists, GpuContext::new found one");
+    let (device, queue) =
+        pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor::default())).unwrap();
+    let ctx = Arc::new(GpuContext::from_device(device, queue, adapter.get_info()));
+    assert_eq!(ctx.limits, ctx.device.limits());
+    let config = StackConfig::new(40, 30, PixelFormat::Rgb8, 6);
+    let fr = frames(40, 30, PixelFormat::Rgb8, 6, 9, 255);
+    check(
+        &ctx,
+        config,
+        &fr,
+        &[0, 1, 2, 3, 4, 5],
+        GpuOptions::default(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn adapters_are_listed_and_auto_prefers_hardware() {
+    let Some(ctx) = ctx() else { return };
+    let list = allfocus::gpu::list_adapters();
+    assert!(!list.is_empty());
+    assert!(list.iter().all(|a| a.backend != "Gl"));
+    match allfocus::gpu::auto_adapter() {
+        allfocus::gpu::AutoPick::Hardware(h) => assert!(!h.is_software()),
+        allfocus::gpu::AutoPick::Cpu(reason) => {
+            assert!(ctx.is_software(), "{reason}");
+            assert!(reason.contains(&ctx.info.name), "{reason}");
+        }
+    }
+}
