@@ -14,7 +14,7 @@ struct SweepParams {
     dispersion_radius: u32,
     area_radius: u32,
     plane_um: f32,
-    _pad: u32,
+    measure: u32,
 }
 
 struct BandParams {

@@ -6,7 +6,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use allfocus::focus::iqm_reference;
+use allfocus::focus::{measure_reference, FocusMeasure};
 use allfocus::gpu::{GpuContext, GpuOptions, GpuStacker};
 use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker};
 use proptest::prelude::*;
@@ -88,7 +88,8 @@ fn ill_conditioned(config: &StackConfig, frames: &[Frame], k: usize, i: usize) -
         (i % config.width as usize) as u32,
         (i / config.width as usize) as u32,
     );
-    let v = |k: usize| iqm_reference(&frames[k].view(), &config.focus, x, y) as f32;
+    let v =
+        |k: usize| measure_reference(&frames[k].view(), config.measure, &config.focus, x, y) as f32;
     let (l, c, r) = (v(k - 1), v(k), v(k + 1));
     let (terms, den) = if l > 0.0 && c > 0.0 && r > 0.0 {
         let (ll, lc, lr) = (l.ln(), c.ln(), r.ln());
@@ -207,16 +208,29 @@ fn format_of(i: u8) -> PixelFormat {
     [PixelFormat::Gray8, PixelFormat::Gray16, PixelFormat::Rgb8][i as usize % 3]
 }
 
+/// The measure drawn, or MLAP where it would overflow 32 bits for the format
+/// (tenengrad and variance refuse 16-bit input with a > 0).
+fn measure_of(i: u8, focus: &FocusParams, format: PixelFormat) -> FocusMeasure {
+    let m = FocusMeasure::ALL[i as usize % 4];
+    if m.validate(focus, format).is_ok() {
+        m
+    } else {
+        FocusMeasure::Mlap
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
 
-    /// Random stacks: sizes 1×1 to 200×150, N up to 64, all formats, radii
-    /// including a = 0 and the wide lanes, in all three push orders.
+    /// Random stacks: sizes 1×1 to 200×150, N up to 64, all formats, all four
+    /// measures (16-bit only with those that fit 32 bits), radii including
+    /// a = 0 and the wide lanes, in all three push orders.
     #[test]
     fn gpu_equals_cpu(
         w in 1u32..=200,
         h in 1u32..=150,
         fmt in 0u8..3,
+        meas in 0u8..4,
         n in 1usize..=64,
         r in 1u32..=2,
         a in 0u32..=4,
@@ -228,12 +242,16 @@ proptest! {
         let n = n.min((400_000 / (w * h) as usize).max(1));
         let format = format_of(fmt);
         let focus = FocusParams { dispersion_radius: r, area_radius: a };
-        let config = StackConfig::new(w, h, format, n).with_focus(focus).with_swing(37.5);
+        let measure = measure_of(meas, &focus, format);
+        let config = StackConfig::new(w, h, format, n)
+            .with_focus(focus)
+            .with_measure(measure)
+            .with_swing(37.5);
         prop_assume!(config.validate().is_ok());
         let fr = frames(w, h, format, n, seed, levels);
         for order in orders(n, seed) {
             if let Err(e) = check(&ctx, config, &fr, &order, GpuOptions::default()) {
-                prop_assert!(false, "{format:?} r={r} a={a} N={n} order {:?}..: {e}", &order[..order.len().min(4)]);
+                prop_assert!(false, "{format:?} {measure:?} r={r} a={a} N={n} order {:?}..: {e}", &order[..order.len().min(4)]);
             }
         }
     }
@@ -268,19 +286,64 @@ fn fixed_cases_cover_every_format_and_lane() {
     }
 }
 
+/// Every measure on every format it accepts, narrow and wide focus slots.
+#[test]
+fn fixed_cases_cover_every_measure() {
+    let Some(ctx) = ctx() else { return };
+    let cases = [
+        (1, 1, PixelFormat::Gray8, 1, 2, 2),
+        (5, 3, PixelFormat::Rgb8, 1, 0, 3),
+        (37, 23, PixelFormat::Gray8, 2, 3, 9),
+        (33, 17, PixelFormat::Rgb8, 3, 1, 17),
+        (50, 40, PixelFormat::Gray16, 2, 2, 12),
+        (9, 20, PixelFormat::Gray16, 1, 0, 5),
+    ];
+    let mut run = 0;
+    for (i, &(w, h, format, r, a, n)) in cases.iter().enumerate() {
+        let focus = FocusParams {
+            dispersion_radius: r,
+            area_radius: a,
+        };
+        for measure in FocusMeasure::ALL {
+            let config = StackConfig::new(w, h, format, n)
+                .with_focus(focus)
+                .with_measure(measure);
+            if config.validate().is_err() {
+                assert_eq!(format, PixelFormat::Gray16, "{measure:?} case {i}");
+                continue;
+            }
+            for levels in [1, 255] {
+                let fr = frames(w, h, format, n, i as u64 * 17 + levels as u64, levels);
+                for order in orders(n, i as u64) {
+                    check(&ctx, config, &fr, &order, GpuOptions::default())
+                        .unwrap_or_else(|e| panic!("case {i} {measure:?} levels {levels}: {e}"));
+                }
+            }
+            run += 1;
+        }
+    }
+    assert!(run >= 20, "{run} cases ran");
+}
+
 #[test]
 fn banded_path_equals_unbanded() {
     let Some(ctx) = ctx() else { return };
-    for (w, h, format, r, a) in [
-        (45, 70, PixelFormat::Gray8, 1, 2),
-        (30, 41, PixelFormat::Rgb8, 2, 4),
-        (21, 33, PixelFormat::Gray16, 1, 0),
+    for (w, h, format, r, a, measure) in [
+        (45, 70, PixelFormat::Gray8, 1, 2, FocusMeasure::Iqm),
+        (30, 41, PixelFormat::Rgb8, 2, 4, FocusMeasure::Iqm),
+        (21, 33, PixelFormat::Gray16, 1, 0, FocusMeasure::Iqm),
+        (40, 60, PixelFormat::Gray8, 3, 3, FocusMeasure::Mlap),
+        (33, 50, PixelFormat::Rgb8, 1, 2, FocusMeasure::Tenengrad),
+        (28, 64, PixelFormat::Gray8, 1, 4, FocusMeasure::Variance),
+        (21, 45, PixelFormat::Gray16, 2, 1, FocusMeasure::Mlap),
     ] {
         let focus = FocusParams {
             dispersion_radius: r,
             area_radius: a,
         };
-        let config = StackConfig::new(w, h, format, 11).with_focus(focus);
+        let config = StackConfig::new(w, h, format, 11)
+            .with_focus(focus)
+            .with_measure(measure);
         let fr = frames(w, h, format, 11, w as u64, 4);
         let order: Vec<usize> = (0..11).collect();
         let mut whole = Stacker::with_gpu(config, ctx.clone(), GpuOptions::default()).unwrap();
@@ -292,10 +355,10 @@ fn banded_path_equals_unbanded() {
         let bands = GpuStacker::new(ctx.clone(), &config, tiny)
             .unwrap()
             .band_count();
-        assert!(bands >= 3, "{format:?} {w}x{h}: {bands} bands");
+        assert!(bands >= 3, "{format:?} {measure:?} {w}x{h}: {bands} bands");
         let mut banded = Stacker::with_gpu(config, ctx.clone(), tiny).unwrap();
         let got = sweep(&mut banded, &fr, &order);
-        assert_eq!(got, want, "{format:?} {w}x{h}");
+        assert_eq!(got, want, "{format:?} {measure:?} {w}x{h}");
         check(&ctx, config, &fr, &order, tiny).unwrap();
     }
     // One row that cannot fit is a DeviceLimit error, not a panic.

@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, Stacker};
+use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker};
 use anyhow::Result;
 use serde::Serialize;
 
@@ -101,8 +101,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
     config.validate()?;
     let scene = Scene::new(args.size, args.size, args.planes, config.swing_um, 1);
-    let frames = (0..args.planes)
-        .map(|k| scene.render(k, format))
+    // At most 30 distinct frames, reused round the sweep, so that the bench's
+    // own memory does not grow with N (the stacker's does not either).
+    let distinct: Vec<usize> = (0..args.planes)
+        .step_by(args.planes.div_ceil(30).max(1))
+        .collect();
+    let frames = distinct
+        .iter()
+        .map(|&k| scene.render(k, format))
         .collect::<allfocus::Result<Vec<_>>>()?;
     drop(scene);
 
@@ -179,12 +185,22 @@ fn print_row(r: &BenchResult) {
 }
 
 /// One sweep: every frame pushed in plane order, then finish.
-fn sweep(stacker: &mut Stacker, frames: &[Frame]) -> allfocus::Result<Duration> {
+fn sweep(
+    stacker: &mut Stacker,
+    frames: &[Frame],
+    out: &mut Option<StackResult>,
+) -> allfocus::Result<Duration> {
+    let planes = stacker.config().planes;
     let t = Instant::now();
-    for (k, f) in frames.iter().enumerate() {
-        stacker.push(f, k)?;
+    for k in 0..planes {
+        // Plane k shows the distinct frame nearest it (frames[k·F/N]).
+        stacker.push(&frames[k * frames.len() / planes], k)?;
     }
-    stacker.finish()?;
+    match out {
+        // A real-time loop keeps its result buffers; so does the bench.
+        Some(r) => stacker.finish_into(r)?,
+        None => *out = Some(stacker.finish()?),
+    }
     Ok(t.elapsed())
 }
 
@@ -196,11 +212,12 @@ fn bench_backend(
     min_time: Duration,
 ) -> allfocus::Result<(Option<String>, Duration, usize)> {
     let mut stacker = Stacker::new(config, backend)?;
-    sweep(&mut stacker, frames)?;
+    let mut out = None;
+    sweep(&mut stacker, frames, &mut out)?;
     let mut times = Vec::new();
     let mut spent = Duration::ZERO;
     while times.len() < 3 || (spent < min_time && times.len() < 100_000) {
-        let t = sweep(&mut stacker, frames)?;
+        let t = sweep(&mut stacker, frames, &mut out)?;
         spent += t;
         times.push(t);
     }

@@ -50,6 +50,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let opts = StackOptions {
         backend: args.backend.into(),
         focus: FocusParams::default(),
+        measure: Default::default(),
         swing_um: Some(truth.swing_um as f32),
         descending: truth.direction == sim::Direction::Down,
     };

@@ -4,7 +4,7 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use allfocus::eval::{evaluate, EvalReport};
+use allfocus::eval::{evaluate, psnr, ssim, EvalReport};
 use allfocus::sim::Truth;
 use allfocus::{io, Frame, Pixels, StackResult};
 use anyhow::{bail, Context, Result};
@@ -15,8 +15,11 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DIR")]
     pub truth: PathBuf,
     /// The folder `allfocus stack` wrote.
-    #[arg(long, value_name = "DIR")]
-    pub result: PathBuf,
+    #[arg(long, value_name = "DIR", required_unless_present = "aif")]
+    pub result: Option<PathBuf>,
+    /// Scores only an AIF image made by another tool (PSNR and SSIM).
+    #[arg(long, value_name = "IMAGE", conflicts_with = "result")]
+    pub aif: Option<PathBuf>,
     /// Prints one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
@@ -83,7 +86,19 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
 
 pub fn run(args: EvalArgs) -> Result<()> {
     let truth = Truth::load(&args.truth)?;
-    let result = load_result(&args.result)?;
+    if let Some(path) = &args.aif {
+        let image = io::read_image(path)?;
+        let max = truth.max_value() as f64;
+        let (psnr_db, ssim) = (psnr(&image, &truth.aif, max)?, ssim(&image, &truth.aif, max)?);
+        if args.json {
+            say!("{}", serde_json::json!({ "aif": { "psnr_db": psnr_db, "ssim": ssim } }));
+        } else {
+            say!("  AIF   PSNR {psnr_db:.2} dB, SSIM {ssim:.4} ({})", path.display());
+        }
+        return Ok(());
+    }
+    let dir = args.result.as_deref().context("--result or --aif is needed")?;
+    let result = load_result(dir)?;
     let report = evaluate(&truth, &result)?;
     if args.json {
         say!("{}", serde_json::to_string_pretty(&report)?);

@@ -8,6 +8,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use allfocus::focus::FocusMeasure;
 use allfocus::io::{self, FrameSource, Staged};
 use allfocus::{
     Backend, Error, FocusParams, Frame, FrameView, PixelFormat, PixelSlice, StackConfig,
@@ -50,9 +51,13 @@ pub struct StackFlags {
     /// IQM dispersion radius r (paper A Eq. 1: 3×3 differences at r = 1).
     #[arg(long, short = 'r', value_name = "R", default_value_t = 1)]
     pub dispersion_radius: u32,
-    /// IQM area radius a (the paper's 5×5 area is a = 2).
+    /// Area radius a of the focus measure (the paper's 5×5 area is a = 2).
     #[arg(long, short = 'a', value_name = "A", default_value_t = 2)]
     pub area_radius: u32,
+    /// Focus measure: iqm (paper A Eq. 1), mlap (sum-modified-Laplacian),
+    /// tenengrad (Sobel) or variance (grey-level variance).
+    #[arg(long, value_name = "M", default_value = "iqm")]
+    pub measure: FocusMeasure,
     /// SWING, the focal range of the sweep in µm [default: 1 µm per plane].
     #[arg(long, value_name = "UM", allow_hyphen_values = true)]
     pub swing: Option<f32>,
@@ -69,6 +74,7 @@ impl StackFlags {
                 dispersion_radius: self.dispersion_radius,
                 area_radius: self.area_radius,
             },
+            measure: self.measure,
             swing_um: self.swing,
             descending: self.descending,
         }
@@ -80,6 +86,7 @@ impl StackFlags {
 pub struct StackOptions {
     pub backend: Backend,
     pub focus: FocusParams,
+    pub measure: FocusMeasure,
     /// SWING in µm; `None` = 1 µm per plane.
     pub swing_um: Option<f32>,
     pub descending: bool,
@@ -87,6 +94,7 @@ pub struct StackOptions {
 
 #[derive(Debug, Serialize)]
 pub struct Parameters {
+    pub measure: FocusMeasure,
     pub dispersion_radius: u32,
     pub area_radius: u32,
     pub swing_um: f32,
@@ -208,7 +216,7 @@ pub fn check_options(opts: &StackOptions, out: &Path) -> Result<()> {
         }
     }
     // Radius ranges; the overflow check for the real format comes later.
-    opts.focus.validate(PixelFormat::Gray8)?;
+    opts.measure.validate(&opts.focus, PixelFormat::Gray8)?;
     if out.exists() && !out.is_dir() {
         bail!("--out {}: exists and is not a directory", out.display());
     }
@@ -239,6 +247,10 @@ pub struct Pipeline<'a> {
     /// Replaces the backend's reason in `summary.json` (a choice made once
     /// for a whole batch).
     pub backend_reason: Option<&'a str>,
+    /// Encodes the outputs one after the other on the calling thread rather
+    /// than in parallel on the rayon pool, so that waiting for the disk
+    /// (each file is synced) blocks that thread and not a core's worker.
+    pub serial_encode: bool,
 }
 
 /// Stacks `inputs` and writes every output into `out`.
@@ -298,7 +310,8 @@ pub fn stack_to_dir_with(
     let t = Instant::now();
     let config = StackConfig::new(first.width(), first.height(), first.format(), n)
         .with_swing(swing_um)
-        .with_focus(opts.focus);
+        .with_focus(opts.focus)
+        .with_measure(opts.measure);
     let mut stacker = match pipeline.stacker {
         Some(make) => make(config)?,
         None => Stacker::new(config, opts.backend)?,
@@ -343,7 +356,7 @@ pub fn stack_to_dir_with(
     let created = !out.exists();
     fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let written = (|| {
-        let mut staged = stage_outputs(out, &result)?;
+        let mut staged = stage_outputs(out, &result, pipeline.serial_encode)?;
         let encode_s = t.elapsed().as_secs_f64();
         let summary = Summary {
             width: result.width,
@@ -354,6 +367,7 @@ pub fn stack_to_dir_with(
             adapter: choice.adapter.clone(),
             backend_reason: choice.reason.clone(),
             parameters: Parameters {
+                measure: opts.measure,
                 dispersion_radius: opts.focus.dispersion_radius,
                 area_radius: opts.focus.area_radius,
                 swing_um,
@@ -403,8 +417,9 @@ fn file_name(p: &Path) -> String {
         .unwrap_or_default()
 }
 
-/// Writes the five image outputs under temporary names, in parallel.
-fn stage_outputs(out: &Path, r: &StackResult) -> allfocus::Result<Vec<Staged>> {
+/// Writes the five image outputs under temporary names, in parallel unless
+/// `serial`.
+fn stage_outputs(out: &Path, r: &StackResult, serial: bool) -> allfocus::Result<Vec<Staged>> {
     let (w, h) = (r.width, r.height);
     let height_map = FrameView::new(w, h, PixelSlice::Gray8(&r.height_map))?;
     let index = FrameView::new(w, h, PixelSlice::Gray16(&r.index))?;
@@ -422,7 +437,11 @@ fn stage_outputs(out: &Path, r: &StackResult) -> allfocus::Result<Vec<Staged>> {
         Box::new(|| io::stage_tiff_f32(out.join(DEPTH_TIF), w, h, &r.depth_um)),
         Box::new(|| io::stage_tiff_f32(out.join(CONFIDENCE_TIF), w, h, &r.confidence)),
     ];
-    jobs.par_iter().map(|job| job()).collect()
+    if serial {
+        jobs.iter().map(|job| job()).collect()
+    } else {
+        jobs.par_iter().map(|job| job()).collect()
+    }
 }
 
 fn stage_json(path: &Path, value: &impl Serialize) -> allfocus::Result<Staged> {

@@ -7,6 +7,7 @@
 //! start on a word boundary in every format (1, 2 or 3 bytes per pixel).
 
 use crate::error::{Error, Result};
+use crate::focus::FocusMeasure;
 use crate::frame::{Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 use crate::stack::{StackConfig, StackResult, SweepParams};
 
@@ -51,7 +52,7 @@ pub struct BandParams {
     pub y0: u32,
     /// Rows it outputs.
     pub rows: u32,
-    /// First image row held in its frame slots (y0 − (r + a), clamped).
+    /// First image row held in its frame slots (y0 − [`halo`], clamped).
     pub py0: u32,
     /// Rows one IQM invocation walks.
     pub seg_rows: u32,
@@ -98,10 +99,35 @@ pub struct BatchParams {
 }
 const _: () = assert!(std::mem::size_of::<BatchParams>() == 16 + 16 * BATCH);
 
-/// Whether every IQM fits 16 bits, so that the IQM slots hold two per word
-/// (the CPU path's u16 lanes use the same test).
+/// Whether every focus value fits 16 bits, so that the IQM (focus) slots hold
+/// two per word (for IQM the CPU path's u16 lanes use the same test).
 pub fn narrow(config: &StackConfig) -> bool {
-    config.focus.max_iqm(config.format.max_value()) < u16::MAX as u64
+    config
+        .measure
+        .max_value(&config.focus, config.format.max_value())
+        < u16::MAX as u64
+}
+
+/// Rows of halo a band's frame slot holds above and below its rows: the area
+/// radius a plus the rows one per-pixel value reads (r for IQM and MLAP, 1
+/// for the Sobel operator, 0 for the variance), so max(r, 1) + a covers all.
+pub fn halo(sweep: &SweepParams) -> u32 {
+    sweep.dispersion_radius.max(1) + sweep.area_radius
+}
+
+/// Whether the sweep's measure runs through `measure.wgsl` (all but IQM).
+pub fn uses_point_pass(sweep: &SweepParams) -> bool {
+    sweep.measure != FocusMeasure::Iqm.code()
+}
+
+/// Rows of per-pixel values `measure.wgsl` keeps for a band: its rows plus a
+/// above and below, clamped to the image; 0 for IQM.
+pub fn point_rows(sweep: &SweepParams, band: &BandParams) -> u32 {
+    if !uses_point_pass(sweep) {
+        return 0;
+    }
+    let a = sweep.area_radius;
+    (band.y0 + band.rows).saturating_add(a).min(sweep.height) - (band.y0 - band.y0.min(a))
 }
 
 /// Bytes per pixel of a packed frame row.
@@ -149,31 +175,44 @@ pub struct BandSizes {
     pub iqm: u64,
     pub state: u64,
     pub out: u64,
+    /// The per-pixel values of `measure.wgsl` (0 for IQM).
+    pub point: u64,
 }
 
 impl BandSizes {
     fn largest(&self) -> u64 {
-        self.frames.max(self.iqm).max(self.state).max(self.out)
+        self.frames
+            .max(self.iqm)
+            .max(self.state)
+            .max(self.out)
+            .max(self.point)
     }
 }
 
 impl Plan {
     /// Cuts the frame into as few bands as the limits allow; each band holds
-    /// its rows plus a halo of r + a rows above and below, so banded results
-    /// equal unbanded ones.
+    /// its rows plus a [`halo`] of max(r, 1) + a rows above and below, so
+    /// banded results equal unbanded ones.
     pub fn new(config: &StackConfig, lim: &PlanLimits) -> Result<Plan> {
         let sweep = config.sweep_params();
         let (w, h) = (sweep.width, sweep.height);
-        let halo = sweep.dispersion_radius + sweep.area_radius;
+        let halo = halo(&sweep);
         let band = |y0: u32, rows: u32| band_params(config, lim, y0, rows, halo);
         let narrow = narrow(config);
-        let fits = |rows: u32| band(0, rows).is_ok_and(|b| sizes(&b).largest() <= lim.max_binding);
-        let most = h.min(lim.max_workgroups);
+        let fits =
+            |rows: u32| band(0, rows).is_ok_and(|b| sizes(&sweep, &b).largest() <= lim.max_binding);
+        // The point pass dispatches a band's rows plus 2a halo rows.
+        let spare = if uses_point_pass(&sweep) {
+            2 * sweep.area_radius
+        } else {
+            0
+        };
+        let most = h.min(lim.max_workgroups.saturating_sub(spare).max(1));
         if !fits(1) {
             let b = band(0, 1)?;
             return Err(Error::DeviceLimit {
                 what: format!("one row of a {w}-pixel-wide frame"),
-                bytes: sizes(&b).largest(),
+                bytes: sizes(&sweep, &b).largest(),
                 limit: lim.max_binding,
             });
         }
@@ -210,7 +249,7 @@ impl Plan {
     }
 
     pub fn sizes(&self, band: &BandParams) -> BandSizes {
-        sizes(band)
+        sizes(&self.sweep, band)
     }
 
     /// Bytes of one band's output buffer (also its share of the readback).
@@ -224,7 +263,7 @@ impl Plan {
 
     /// Sample rows a band's frame slot holds.
     pub fn frame_rows(&self, band: &BandParams) -> u32 {
-        let halo = self.sweep.dispersion_radius + self.sweep.area_radius;
+        let halo = halo(&self.sweep);
         (band.y0 + band.rows)
             .saturating_add(halo)
             .min(self.sweep.height)
@@ -382,12 +421,13 @@ fn band_params(
     })
 }
 
-fn sizes(b: &BandParams) -> BandSizes {
+fn sizes(sweep: &SweepParams, b: &BandParams) -> BandSizes {
     let quads = b.rows as u64 * b.stride as u64 / 4;
     BandSizes {
         frames: BATCH as u64 * b.slot_words as u64 * 4,
         iqm: BATCH as u64 * b.iqm_words as u64 * 4,
         state: STATE_FIELDS as u64 * quads * 16,
         out: OUT_FIELDS as u64 * quads * 16,
+        point: point_rows(sweep, b) as u64 * b.stride as u64 * 4,
     }
 }

@@ -1,12 +1,17 @@
 //! The GPU backend: the streaming stacker as WGSL compute shaders (top-level
 //! `shaders/`) on wgpu, bit-exact with the CPU path on every integer output.
 //!
-//! Three kernels, each with a CPU twin in [`twin`] on the same parameter
+//! Four kernels, each with a CPU twin in [`twin`] on the same parameter
 //! structs ([`crate::stack::SweepParams`] plus [`BandParams`] /
 //! [`BatchParams`]):
 //! - `iqm.wgsl`: paper A Eq. (1), D and the (2a+1)² area sum of one frame.
 //!   One invocation walks a segment of rows for a quad of 4 columns with a
 //!   sliding window in registers (no shared memory, no barriers);
+//! - `measure.wgsl`: the other focus measures (MLAP, Tenengrad, variance) in
+//!   two passes, the per-pixel values of the band's rows and a rows of halo
+//!   (one invocation per pixel), then their (2a+1)² area sums (one per quad),
+//!   written to the frame's IQM slot in `iqm.wgsl`'s layout; IQM itself keeps
+//!   its fused kernel;
 //! - `select.wgsl`: the running max-focus selection (greater IQM wins, ties go
 //!   to the lower plane) with the neighbour values and the focus sum, over a
 //!   batch of up to [`layout::BATCH`] frames, so the per-pixel state is read
@@ -15,7 +20,8 @@
 //!   the twin of [`crate::stack::finalize_pixel`].
 //!
 //! Frames too large for one storage binding are cut into bands of rows, each
-//! with its own buffers and a halo of r + a rows ([`layout::Plan`]).
+//! with its own buffers and a halo of max(r, 1) + a rows ([`layout::Plan`],
+//! [`layout::halo`]).
 //!
 //! On lavapipe (2 cores) a 512×512 Gray8 sweep runs at about 6 ns per pixel
 //! and frame (`examples/gpu_probe.rs`). Two things matter there: a memory

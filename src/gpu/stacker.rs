@@ -15,11 +15,12 @@ use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine, SweepParams
 const IQM_WGSL: &str = include_str!("../../shaders/iqm.wgsl");
 const SELECT_WGSL: &str = include_str!("../../shaders/select.wgsl");
 const FINALIZE_WGSL: &str = include_str!("../../shaders/finalize.wgsl");
+const MEASURE_WGSL: &str = include_str!("../../shaders/measure.wgsl");
 
 /// Pushes that may be queued on the device before `push` waits for the oldest.
 const IN_FLIGHT: usize = BATCH;
 
-/// Invocations per workgroup (x) in all three shaders.
+/// Invocations per workgroup (x) in all four shaders.
 const WORKGROUP: u32 = 64;
 
 /// `iqm.wgsl` with its window arrays sized for this sweep. WGSL cannot size a
@@ -90,8 +91,11 @@ struct GpuBand {
     frames: wgpu::Buffer,
     state: wgpu::Buffer,
     out: wgpu::Buffer,
-    /// One per frame slot.
+    /// One per frame slot: `iqm.wgsl`'s, or for the other measures
+    /// `measure.wgsl`'s point pass.
     iqm_groups: Vec<wgpu::BindGroup>,
+    /// One per frame slot: `measure.wgsl`'s area pass (empty for IQM).
+    area_groups: Vec<wgpu::BindGroup>,
     select_group: wgpu::BindGroup,
     finalize_group: wgpu::BindGroup,
 }
@@ -109,7 +113,10 @@ pub struct GpuStacker {
     ctx: Arc<GpuContext>,
     plan: Plan,
     swing_um: f32,
+    /// `iqm.wgsl`, or `measure.wgsl`'s point pass for the other measures.
     iqm: wgpu::ComputePipeline,
+    /// `measure.wgsl`'s area pass (measures other than IQM).
+    area: Option<wgpu::ComputePipeline>,
     select: wgpu::ComputePipeline,
     finalize: wgpu::ComputePipeline,
     bands: Vec<GpuBand>,
@@ -176,7 +183,7 @@ impl GpuStacker {
             ("FORMAT", config.format.code() as f64),
             ("NARROW", narrow),
         ];
-        let pipeline = |name: &str, src: &str, constants: &[(&str, f64)]| {
+        let pipeline = |name: &str, src: &str, entry: &str, constants: &[(&str, f64)]| {
             // Bounds checks stay on; only the loop-bounding counter wgpu adds
             // to every loop is dropped: it hides the constant trip counts, so
             // nothing unrolls and lavapipe runs the IQM kernel ~10x slower.
@@ -186,7 +193,7 @@ impl GpuStacker {
                 label: Some(name),
                 source: wgpu::ShaderSource::Wgsl(src.into()),
             };
-            // SAFETY: every loop in the three shaders runs a number of times
+            // SAFETY: every loop in the four shaders runs a number of times
             // bounded by constants or uniforms (radii, rows, batch size), so
             // none can run forever, which is all that loop bounding guards.
             let module = unsafe { device.create_shader_module_trusted(desc, checks) };
@@ -194,7 +201,7 @@ impl GpuStacker {
                 label: Some(name),
                 layout: None,
                 module: &module,
-                entry_point: Some("main"),
+                entry_point: Some(entry),
                 compilation_options: wgpu::PipelineCompilationOptions {
                     constants,
                     zero_initialize_workgroup_memory: false,
@@ -202,9 +209,24 @@ impl GpuStacker {
                 cache: None,
             })
         };
-        let iqm = pipeline("iqm", &iqm_source(&sweep), &iqm_constants);
-        let select = pipeline("select", SELECT_WGSL, &[("NARROW", narrow)]);
-        let finalize = pipeline("finalize", FINALIZE_WGSL, &[]);
+        let measure_constants = [
+            ("MEASURE", sweep.measure as f64),
+            ("A", sweep.area_radius as f64),
+            ("FORMAT", config.format.code() as f64),
+            ("NARROW", narrow),
+        ];
+        let point_pass = uses_point_pass(&sweep);
+        let (iqm, area) = if point_pass {
+            (
+                pipeline("point", MEASURE_WGSL, "point", &measure_constants),
+                Some(pipeline("area", MEASURE_WGSL, "main", &measure_constants)),
+            )
+        } else {
+            let iqm = pipeline("iqm", &iqm_source(&sweep), "main", &iqm_constants);
+            (iqm, None)
+        };
+        let select = pipeline("select", SELECT_WGSL, "main", &[("NARROW", narrow)]);
+        let finalize = pipeline("finalize", FINALIZE_WGSL, "main", &[]);
 
         let buffer = |label: &str, size: u64, usage: wgpu::BufferUsages| {
             device.create_buffer(&wgpu::BufferDescriptor {
@@ -224,12 +246,11 @@ impl GpuStacker {
             plan.readback_bytes(),
             wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         );
-        let group = |pipe: &wgpu::ComputePipeline, res: &[wgpu::BindingResource<'_>]| {
+        let group_at = |pipe: &wgpu::ComputePipeline, res: &[(u32, wgpu::BindingResource<'_>)]| {
             let entries: Vec<_> = res
                 .iter()
-                .enumerate()
                 .map(|(i, r)| wgpu::BindGroupEntry {
-                    binding: i as u32,
+                    binding: *i,
                     resource: r.clone(),
                 })
                 .collect();
@@ -238,6 +259,10 @@ impl GpuStacker {
                 layout: &pipe.get_bind_group_layout(0),
                 entries: &entries,
             })
+        };
+        let group = |pipe: &wgpu::ComputePipeline, res: &[wgpu::BindingResource<'_>]| {
+            let res: Vec<_> = (0u32..).zip(res.iter().cloned()).collect();
+            group_at(pipe, &res)
         };
         let bands = plan
             .bands
@@ -252,19 +277,49 @@ impl GpuStacker {
                 let out = buffer("out", s.out, storage | wgpu::BufferUsages::COPY_SRC);
                 let (slot_bytes, iqm_bytes) =
                     (params.slot_words as u64 * 4, params.iqm_words as u64 * 4);
+                let point_buf = buffer("point", s.point, storage);
                 let iqm_groups = (0..BATCH as u64)
                     .map(|k| {
-                        group(
-                            &iqm,
-                            &[
-                                whole(&sweep_buf),
-                                whole(&band_buf),
-                                part(&frames, k * slot_bytes, slot_bytes),
-                                part(&iqm_buf, k * iqm_bytes, iqm_bytes),
-                            ],
-                        )
+                        let frame = part(&frames, k * slot_bytes, slot_bytes);
+                        if point_pass {
+                            group_at(
+                                &iqm,
+                                &[
+                                    (0, whole(&sweep_buf)),
+                                    (1, whole(&band_buf)),
+                                    (2, frame),
+                                    (3, whole(&point_buf)),
+                                ],
+                            )
+                        } else {
+                            group(
+                                &iqm,
+                                &[
+                                    whole(&sweep_buf),
+                                    whole(&band_buf),
+                                    frame,
+                                    part(&iqm_buf, k * iqm_bytes, iqm_bytes),
+                                ],
+                            )
+                        }
                     })
                     .collect();
+                let area_groups = match &area {
+                    Some(area) => (0..BATCH as u64)
+                        .map(|k| {
+                            group_at(
+                                area,
+                                &[
+                                    (0, whole(&sweep_buf)),
+                                    (1, whole(&band_buf)),
+                                    (4, whole(&point_buf)),
+                                    (5, part(&iqm_buf, k * iqm_bytes, iqm_bytes)),
+                                ],
+                            )
+                        })
+                        .collect(),
+                    None => Vec::new(),
+                };
                 let select_group = group(
                     &select,
                     &[
@@ -291,6 +346,7 @@ impl GpuStacker {
                     state,
                     out,
                     iqm_groups,
+                    area_groups,
                     select_group,
                     finalize_group,
                 }
@@ -299,6 +355,7 @@ impl GpuStacker {
         GpuStacker {
             swing_um: config.swing_um,
             iqm,
+            area,
             select,
             finalize,
             bands,
@@ -351,14 +408,37 @@ impl GpuStacker {
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.iqm);
-            for b in &self.bands {
-                let p = &b.params;
-                pass.set_bind_group(0, &b.iqm_groups[slot as usize], &[]);
-                pass.dispatch_workgroups(
-                    p.stride.div_ceil(4 * WORKGROUP),
-                    p.rows.div_ceil(p.seg_rows),
-                    1,
-                );
+            match &self.area {
+                None => {
+                    for b in &self.bands {
+                        let p = &b.params;
+                        pass.set_bind_group(0, &b.iqm_groups[slot as usize], &[]);
+                        pass.dispatch_workgroups(
+                            p.stride.div_ceil(4 * WORKGROUP),
+                            p.rows.div_ceil(p.seg_rows),
+                            1,
+                        );
+                    }
+                }
+                Some(area) => {
+                    // Per-pixel values (one invocation per pixel), then the
+                    // area sums (one per quad) into the frame's IQM slot.
+                    for b in &self.bands {
+                        let p = &b.params;
+                        pass.set_bind_group(0, &b.iqm_groups[slot as usize], &[]);
+                        pass.dispatch_workgroups(
+                            p.stride.div_ceil(WORKGROUP),
+                            point_rows(&self.plan.sweep, p),
+                            1,
+                        );
+                    }
+                    pass.set_pipeline(area);
+                    for b in &self.bands {
+                        let p = &b.params;
+                        pass.set_bind_group(0, &b.area_groups[slot as usize], &[]);
+                        pass.dispatch_workgroups(p.stride.div_ceil(4 * WORKGROUP), p.rows, 1);
+                    }
+                }
             }
             if self.batch.count as usize == BATCH {
                 self.record_select(&mut pass);
@@ -496,6 +576,19 @@ mod tests {
                 FINALIZE_WGSL.contains(&format!("const {name}: u32 = {v}u;")),
                 "{name}"
             );
+        }
+    }
+
+    #[test]
+    fn measure_codes_match_the_host() {
+        use crate::focus::FocusMeasure;
+        for (name, m) in [
+            ("MLAP", FocusMeasure::Mlap),
+            ("TENENGRAD", FocusMeasure::Tenengrad),
+            ("VARIANCE", FocusMeasure::Variance),
+        ] {
+            let line = format!("const {name}: u32 = {}u;", m.code());
+            assert!(MEASURE_WGSL.contains(&line), "{line}");
         }
     }
 

@@ -1,4 +1,4 @@
-//! CPU twins of the three shaders, written loop for loop like the WGSL so the
+//! CPU twins of the four shaders, written loop for loop like the WGSL so the
 //! two can be read side by side, on the same parameter structs
 //! ([`SweepParams`], [`BandParams`], [`BatchParams`]) and the same buffer
 //! layout ([`super::layout`]). [`TwinStacker`] runs the whole GPU algorithm
@@ -217,6 +217,122 @@ pub fn iqm_invocation(
     }
 }
 
+const MLAP: u32 = 1;
+const TENENGRAD: u32 = 2;
+const VARIANCE: u32 = 3;
+
+/// Twin of `measure.wgsl` `byte_at`.
+fn byte_at(frame: &[u32], b: u32) -> u32 {
+    (frame[(b >> 2) as usize] >> (8 * (b & 3))) & 0xff
+}
+
+/// Twin of `measure.wgsl` `sample`.
+fn sample(p: &SweepParams, band: &BandParams, frame: &[u32], x: i32, y: i32) -> i32 {
+    let xc = x.clamp(0, p.width as i32 - 1) as u32;
+    let yc = y.clamp(0, p.height as i32 - 1) as u32;
+    let b = (yc - band.py0) * band.row_words * 4 + xc * bytes_per_pixel_code(p.format);
+    let mut v = byte_at(frame, b);
+    if p.format == 1 {
+        v |= byte_at(frame, b + 1) << 8;
+    } else if p.format == 2 {
+        v = (77 * v + 150 * byte_at(frame, b + 1) + 29 * byte_at(frame, b + 2) + 128) >> 8;
+    }
+    v as i32
+}
+
+/// Twin of `measure.wgsl` `point_row0`.
+fn point_row0(p: &SweepParams, band: &BandParams) -> u32 {
+    band.y0 - band.y0.min(p.area_radius)
+}
+
+/// Twin of `measure.wgsl` `point` at invocation (x, t): the per-pixel value
+/// at column x of point row t, into `point` (the band's point buffer).
+pub fn measure_point_invocation(
+    p: &SweepParams,
+    band: &BandParams,
+    frame: &[u32],
+    point: &mut [u32],
+    x: u32,
+    t: u32,
+) {
+    let y0 = point_row0(p, band);
+    let y = y0 + t;
+    let yend = (band.y0 + band.rows + p.area_radius).min(p.height);
+    if x >= p.width || y >= yend {
+        return;
+    }
+    let at = |dx: i32, dy: i32| sample(p, band, frame, x as i32 + dx, y as i32 + dy);
+    let v = if p.measure == MLAP {
+        let s = p.dispersion_radius as i32;
+        let c = 2 * at(0, 0);
+        ((c - at(-s, 0) - at(s, 0)).abs() + (c - at(0, -s) - at(0, s)).abs()) as u32
+    } else if p.measure == TENENGRAD {
+        let (nw, n, ne) = (at(-1, -1), at(0, -1), at(1, -1));
+        let (w, e) = (at(-1, 0), at(1, 0));
+        let (sw, s, se) = (at(-1, 1), at(0, 1), at(1, 1));
+        let gx = ne + 2 * e + se - nw - 2 * w - sw;
+        let gy = sw + 2 * s + se - nw - 2 * n - ne;
+        (gx * gx + gy * gy) as u32
+    } else {
+        at(0, 0) as u32
+    };
+    point[(t * band.stride + x) as usize] = v;
+}
+
+/// Twin of `measure.wgsl` `main` at invocation (qx, row): the area sums of
+/// the quad's 4 pixels into `focus` (the frame's IQM slot).
+pub fn measure_area_invocation(
+    p: &SweepParams,
+    band: &BandParams,
+    narrow: bool,
+    point: &[u32],
+    focus: &mut [u32],
+    qx: u32,
+    row: u32,
+) {
+    let qpr = band.stride / 4;
+    if qx >= qpr || row >= band.rows {
+        return;
+    }
+    let a = p.area_radius;
+    let y0 = point_row0(p, band);
+    let y = band.y0 + row;
+    let x0 = (qx * 4) as i32 - a as i32;
+    let (wmax, hmax) = (p.width as i32 - 1, p.height as i32 - 1);
+    let mut s1 = [0u32; 4];
+    let mut s2 = [0u32; 4];
+    for j in 0..=2 * a {
+        let yy = (y as i32 - a as i32 + j as i32).clamp(0, hmax) as u32;
+        let base = (yy - y0) * band.stride;
+        for i in 0..4 + 2 * a {
+            let v = point[(base + (x0 + i as i32).clamp(0, wmax) as u32) as usize];
+            for k in 0..4 {
+                if i >= k as u32 && i <= k as u32 + 2 * a {
+                    s1[k] = s1[k].wrapping_add(v);
+                    if p.measure == VARIANCE {
+                        s2[k] = s2[k].wrapping_add(v.wrapping_mul(v));
+                    }
+                }
+            }
+        }
+    }
+    let mut acc = s1;
+    if p.measure == VARIANCE {
+        let n = (2 * a + 1) * (2 * a + 1);
+        acc = std::array::from_fn(|k| {
+            n.wrapping_mul(s2[k])
+                .wrapping_sub(s1[k].wrapping_mul(s1[k]))
+        });
+    }
+    let q = (row * qpr + qx) as usize;
+    if narrow {
+        focus[2 * q] = acc[0] | acc[1] << 16;
+        focus[2 * q + 1] = acc[2] | acc[3] << 16;
+    } else {
+        focus[4 * q..4 * q + 4].copy_from_slice(&acc);
+    }
+}
+
 /// Twin of `select.wgsl` `pixel`.
 fn pixel(p: &SweepParams, band: &BandParams, frames: &[u32], slot: u32, x: u32, y: u32) -> u32 {
     let bpp = bytes_per_pixel_code(p.format);
@@ -357,6 +473,7 @@ struct TwinBand {
     params: BandParams,
     frames: Vec<u32>,
     iqm: Vec<u32>,
+    point: Vec<u32>,
     state: Vec<[u32; 4]>,
     out: Vec<[u32; 4]>,
 }
@@ -383,6 +500,7 @@ impl TwinStacker {
                     params: *b,
                     frames: vec![0; (s.frames / 4) as usize],
                     iqm: vec![0; (s.iqm / 4) as usize],
+                    point: vec![0; (s.point / 4) as usize],
                     state: vec![[0; 4]; (s.state / 16) as usize],
                     out: vec![[0; 4]; (s.out / 16) as usize],
                 }
@@ -433,6 +551,19 @@ impl SweepEngine for TwinStacker {
                 .pack_band(&bp, frame, bytemuck::cast_slice_mut(words));
             let iqm =
                 &mut b.iqm[(slot * bp.iqm_words) as usize..((slot + 1) * bp.iqm_words) as usize];
+            if uses_point_pass(&p) {
+                for t in 0..point_rows(&p, &bp) {
+                    for x in 0..bp.stride {
+                        measure_point_invocation(&p, &bp, words, &mut b.point, x, t);
+                    }
+                }
+                for row in 0..bp.rows {
+                    for qx in 0..bp.stride / 4 {
+                        measure_area_invocation(&p, &bp, self.plan.narrow, &b.point, iqm, qx, row);
+                    }
+                }
+                continue;
+            }
             for seg in 0..bp.rows.div_ceil(bp.seg_rows) {
                 for qx in 0..bp.stride / 4 {
                     iqm_invocation(&p, &bp, self.plan.narrow, words, iqm, qx, seg);
@@ -476,7 +607,7 @@ impl SweepEngine for TwinStacker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::focus::FocusParams;
+    use crate::focus::{measure_reference, FocusMeasure, FocusParams};
     use crate::frame::{Frame, PixelFormat};
     use crate::stack::cpu::CpuStacker;
 
@@ -540,12 +671,21 @@ mod tests {
             (6, 30, PixelFormat::Rgb8, 1, 3, 17, 2600, 7),
             (3, 8, PixelFormat::Gray16, 3, 2, 4, u64::MAX, 1),
         ];
-        for (i, &(w, h, format, r, a, n, max_binding, seg)) in cases.iter().enumerate() {
+        let runs = cases
+            .iter()
+            .flat_map(|c| FocusMeasure::ALL.map(|m| (*c, m)))
+            .enumerate();
+        for (i, ((w, h, format, r, a, n, max_binding, seg), measure)) in runs {
             let focus = FocusParams {
                 dispersion_radius: r,
                 area_radius: a,
             };
-            let config = StackConfig::new(w, h, format, n).with_focus(focus);
+            let config = StackConfig::new(w, h, format, n)
+                .with_focus(focus)
+                .with_measure(measure);
+            if config.validate().is_err() {
+                continue;
+            }
             let fr = frames(w, h, format, n, i as u64 + 1);
             let up: Vec<usize> = (0..n).collect();
             let down: Vec<usize> = (0..n).rev().collect();
@@ -562,6 +702,110 @@ mod tests {
                 assert_eq!(got.height_map, want.height_map, "case {i}");
                 assert_eq!(got.depth_um, want.depth_um, "case {i}");
                 assert_eq!(got.confidence, want.confidence, "case {i}");
+            }
+        }
+    }
+
+    /// The two `measure.wgsl` passes, band by band, equal
+    /// [`measure_reference`] at every pixel, narrow and wide slots, with and
+    /// without bands.
+    #[test]
+    fn measure_twin_matches_reference() {
+        let measures = [
+            FocusMeasure::Mlap,
+            FocusMeasure::Tenengrad,
+            FocusMeasure::Variance,
+        ];
+        let cases = [
+            (1, 1, PixelFormat::Gray8, 1, 2, u64::MAX),
+            (7, 5, PixelFormat::Gray8, 1, 0, u64::MAX),
+            (13, 11, PixelFormat::Rgb8, 2, 1, u64::MAX),
+            (9, 17, PixelFormat::Gray16, 1, 0, 2048),
+            (21, 19, PixelFormat::Gray8, 3, 4, 6000),
+            (6, 30, PixelFormat::Rgb8, 1, 3, 2600),
+            (10, 23, PixelFormat::Gray16, 2, 2, 3000),
+        ];
+        let mut checked = 0;
+        for (i, &(w, h, format, r, a, max_binding)) in cases.iter().enumerate() {
+            for measure in measures {
+                let focus = FocusParams {
+                    dispersion_radius: r,
+                    area_radius: a,
+                };
+                let config = StackConfig::new(w, h, format, 1)
+                    .with_focus(focus)
+                    .with_measure(measure);
+                if config.validate().is_err() {
+                    continue;
+                }
+                let frame = &frames(w, h, format, 1, i as u64 + 7)[0];
+                let plan = Plan::new(&config, &limits(max_binding, 4)).unwrap();
+                if max_binding != u64::MAX {
+                    assert!(plan.bands.len() > 1, "case {i}: one band");
+                }
+                let p = plan.sweep;
+                let mut got = vec![0u32; (w * h) as usize];
+                for bp in &plan.bands {
+                    let s = plan.sizes(bp);
+                    let mut words = vec![0u32; bp.slot_words as usize];
+                    plan.pack_band(bp, frame.view(), bytemuck::cast_slice_mut(&mut words));
+                    let mut point = vec![0u32; (s.point / 4) as usize];
+                    let mut focus = vec![0u32; bp.iqm_words as usize];
+                    for t in 0..point_rows(&p, bp) {
+                        for x in 0..bp.stride {
+                            measure_point_invocation(&p, bp, &words, &mut point, x, t);
+                        }
+                    }
+                    for row in 0..bp.rows {
+                        for qx in 0..bp.stride / 4 {
+                            measure_area_invocation(
+                                &p,
+                                bp,
+                                plan.narrow,
+                                &point,
+                                &mut focus,
+                                qx,
+                                row,
+                            );
+                        }
+                    }
+                    for row in 0..bp.rows {
+                        for x in 0..w {
+                            let q = row * bp.stride / 4 + x / 4;
+                            let v = load_iqm(bp, plan.narrow, &focus, 0, q)[(x % 4) as usize];
+                            got[((bp.y0 + row) * w + x) as usize] = v;
+                        }
+                    }
+                }
+                for y in 0..h {
+                    for x in 0..w {
+                        let want = measure_reference(&frame.view(), measure, &focus, x, y);
+                        assert_eq!(
+                            got[(y * w + x) as usize],
+                            want,
+                            "case {i} {measure:?} at ({x}, {y})"
+                        );
+                    }
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked >= 15, "{checked} cases checked");
+    }
+
+    #[test]
+    fn halo_covers_every_measure() {
+        for measure in FocusMeasure::ALL {
+            for (r, a) in [(1, 0), (1, 2), (3, 1), (8, 16)] {
+                let focus = FocusParams {
+                    dispersion_radius: r,
+                    area_radius: a,
+                };
+                let p = StackConfig::new(9, 9, PixelFormat::Gray8, 2)
+                    .with_focus(focus)
+                    .with_measure(measure)
+                    .sweep_params();
+                assert!(halo(&p) >= r.max(1) + a);
             }
         }
     }

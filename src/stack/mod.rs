@@ -321,13 +321,6 @@ impl Stacker {
                 let ctx = Arc::new(crate::gpu::GpuContext::new()?);
                 Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())
             }
-            Backend::Auto if config.measure != FocusMeasure::Iqm => Ok(Self::cpu_with_reason(
-                config,
-                &format!(
-                    "auto: the {} measure runs on the CPU backend only",
-                    config.measure.name()
-                ),
-            )),
             Backend::Auto => match crate::gpu::auto_adapter() {
                 crate::gpu::AutoPick::Hardware(ctx) => {
                     let mut s =
@@ -361,12 +354,6 @@ impl Stacker {
         options: crate::gpu::GpuOptions,
     ) -> Result<Self> {
         config.validate()?;
-        if config.measure != FocusMeasure::Iqm {
-            return Err(Error::InvalidParameter(format!(
-                "the {} measure is not available on the GPU backend yet (use --backend cpu)",
-                config.measure.name()
-            )));
-        }
         let adapter = ctx.adapter_name();
         let engine = Box::new(crate::gpu::GpuStacker::new(ctx, &config, options)?);
         Ok(Self::from_engine(
