@@ -31,13 +31,23 @@ pub struct FocusParams {
 }
 
 impl Default for FocusParams {
-    /// The paper's setting: 3×3 differences, 5×5 area.
+    /// 3×3 differences over a 15×15 area (r = 1, a = 7): chosen by
+    /// measurement (docs/accuracy.md), where it cut the depth RMSE of the
+    /// paper's 5×5 area several-fold on every simulated scene.
     fn default() -> Self {
         FocusParams {
             dispersion_radius: 1,
-            area_radius: 2,
+            area_radius: 7,
         }
     }
+}
+
+impl FocusParams {
+    /// Paper A's setting: 3×3 differences, 5×5 area (§III.C).
+    pub const PAPER: FocusParams = FocusParams {
+        dispersion_radius: 1,
+        area_radius: 2,
+    };
 }
 
 impl FocusParams {

@@ -11,7 +11,7 @@ use allfocus::io::{read_image, read_tiff_f32, write_multipage_tiff, write_png};
 use allfocus::{Frame, PixelFormat, Pixels};
 use serde_json::Value;
 
-const W: u32 = 60;
+const W: u32 = 120;
 const H: u32 = 20;
 const N: usize = 5;
 /// Band b (x in [12b, 12b+12)) is sharpest in frame b.
@@ -99,9 +99,14 @@ fn write_frames(dir: &Path, format: PixelFormat) -> Vec<PathBuf> {
 }
 
 /// Pixels at least 3 px inside band b (IQM with r = 1, a = 2 reaches 3 px).
+/// Pixels whose whole focus window (r + a of the default measure, plus one
+/// for the refinement's neighbours) lies inside band b.
 fn interior(b: usize) -> impl Iterator<Item = usize> {
-    let x0 = b as u32 * BAND + 3;
-    let x1 = (b as u32 + 1) * BAND - 3;
+    let f = allfocus::FocusParams::default();
+    let margin = f.dispersion_radius + f.area_radius + 1;
+    assert!(2 * margin < BAND, "bands too narrow for the default focus window");
+    let x0 = b as u32 * BAND + margin;
+    let x1 = (b as u32 + 1) * BAND - margin;
     (0..H).flat_map(move |y| (x0..x1).map(move |x| (y * W + x) as usize))
 }
 
@@ -219,7 +224,8 @@ fn stack_directory_writes_all_outputs_and_summary() {
     assert_eq!(s["backend_reason"], "requested");
     let p = &s["parameters"];
     assert_eq!(p["dispersion_radius"], 1);
-    assert_eq!(p["area_radius"], 2);
+    assert_eq!(p["area_radius"], 7);
+    assert_eq!(p["measure"], "iqm");
     assert_eq!(p["swing_um"], 20.0);
     assert_eq!(p["plane_um"], 4.0);
     assert_eq!(p["descending"], false);

@@ -51,6 +51,8 @@ pub struct BenchArgs {
     pub format: FormatArg,
     #[arg(long, short = 'r', value_name = "R", default_value_t = 1)]
     pub dispersion_radius: u32,
+    /// Area radius a; the default 2 is paper A's 5×5 area, the setting the
+    /// throughput figures in docs/performance.md are quoted at.
     #[arg(long, short = 'a', value_name = "A", default_value_t = 2)]
     pub area_radius: u32,
     /// Least time spent in timed sweeps per backend, seconds.

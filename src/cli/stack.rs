@@ -51,8 +51,9 @@ pub struct StackFlags {
     /// IQM dispersion radius r (paper A Eq. 1: 3×3 differences at r = 1).
     #[arg(long, short = 'r', value_name = "R", default_value_t = 1)]
     pub dispersion_radius: u32,
-    /// Area radius a of the focus measure (the paper's 5×5 area is a = 2).
-    #[arg(long, short = 'a', value_name = "A", default_value_t = 2)]
+    /// Area radius a of the focus measure: a (2a+1)² area. The default 7
+    /// (15×15) was chosen by measurement; paper A's 5×5 area is a = 2.
+    #[arg(long, short = 'a', value_name = "A", default_value_t = 7)]
     pub area_radius: u32,
     /// Focus measure: iqm (paper A Eq. 1), mlap (sum-modified-Laplacian),
     /// tenengrad (Sobel) or variance (grey-level variance).
