@@ -892,10 +892,18 @@ impl SweepEngine for CpuStacker {
             (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => {
                 e.push_with(&frame, plane, nb, copy_gray(s, w))
             }
-            (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => e.push_with(&frame, plane, nb, copy_gray(s, w)),
-            (Inner::Gray16(e), PixelSlice::Gray16(s)) => e.push_with(&frame, plane, nb, copy_gray(s, w)),
-            (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => e.push_with(&frame, plane, nb, copy_rgb(s, w)),
-            (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => e.push_with(&frame, plane, nb, copy_rgb(s, w)),
+            (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => {
+                e.push_with(&frame, plane, nb, copy_gray(s, w))
+            }
+            (Inner::Gray16(e), PixelSlice::Gray16(s)) => {
+                e.push_with(&frame, plane, nb, copy_gray(s, w))
+            }
+            (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => {
+                e.push_with(&frame, plane, nb, copy_rgb(s, w))
+            }
+            (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => {
+                e.push_with(&frame, plane, nb, copy_rgb(s, w))
+            }
             _ => {
                 return Err(crate::error::Error::FormatMismatch {
                     want: self.config.format,
