@@ -104,7 +104,10 @@ fn write_frames(dir: &Path, format: PixelFormat) -> Vec<PathBuf> {
 fn interior(b: usize) -> impl Iterator<Item = usize> {
     let f = allfocus::FocusParams::default();
     let margin = f.dispersion_radius + f.area_radius + 1;
-    assert!(2 * margin < BAND, "bands too narrow for the default focus window");
+    assert!(
+        2 * margin < BAND,
+        "bands too narrow for the default focus window"
+    );
     let x0 = b as u32 * BAND + margin;
     let x1 = (b as u32 + 1) * BAND - margin;
     (0..H).flat_map(move |y| (x0..x1).map(move |x| (y * W + x) as usize))

@@ -89,15 +89,27 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if let Some(path) = &args.aif {
         let image = io::read_image(path)?;
         let max = truth.max_value() as f64;
-        let (psnr_db, ssim) = (psnr(&image, &truth.aif, max)?, ssim(&image, &truth.aif, max)?);
+        let (psnr_db, ssim) = (
+            psnr(&image, &truth.aif, max)?,
+            ssim(&image, &truth.aif, max)?,
+        );
         if args.json {
-            say!("{}", serde_json::json!({ "aif": { "psnr_db": psnr_db, "ssim": ssim } }));
+            say!(
+                "{}",
+                serde_json::json!({ "aif": { "psnr_db": psnr_db, "ssim": ssim } })
+            );
         } else {
-            say!("  AIF   PSNR {psnr_db:.2} dB, SSIM {ssim:.4} ({})", path.display());
+            say!(
+                "  AIF   PSNR {psnr_db:.2} dB, SSIM {ssim:.4} ({})",
+                path.display()
+            );
         }
         return Ok(());
     }
-    let dir = args.result.as_deref().context("--result or --aif is needed")?;
+    let dir = args
+        .result
+        .as_deref()
+        .context("--result or --aif is needed")?;
     let result = load_result(dir)?;
     let report = evaluate(&truth, &result)?;
     if args.json {

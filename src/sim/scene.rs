@@ -665,7 +665,11 @@ pub fn build(cfg: &SimConfig, grid: &Grid, z_top: f64) -> SceneModel {
             left.velocity_um_s = glass_v;
             right.velocity_um_s = glass_v;
             let seeded = rng.range(20.0, 96.0);
-            let d = cfg.sphere_diameter_um.unwrap_or(seeded).min(0.3 * fov).max(10.0);
+            let d = cfg
+                .sphere_diameter_um
+                .unwrap_or(seeded)
+                .min(0.3 * fov)
+                .max(10.0);
             let r = d / 2.0;
             let zc = (z_left + z_right) / 2.0;
             let sphere = Sphere {
