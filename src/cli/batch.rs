@@ -80,6 +80,7 @@ pub fn run(args: BatchArgs) -> Result<()> {
     let [root] = args.inputs.as_slice() else {
         bail!("give one ROOT folder or manifest (several only with --merge)");
     };
+    let start = Instant::now();
     let opts = args.flags.options();
     check_options(&opts, &args.out)?;
     let jobs = args.jobs.unwrap_or_else(rayon::current_num_threads);
@@ -100,7 +101,6 @@ pub fn run(args: BatchArgs) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     signal::on_interrupt(stop.clone());
 
-    let start = Instant::now();
     let make = |config: StackConfig| engine.stacker(config);
     let ctx = Ctx {
         out: &args.out,
@@ -111,6 +111,7 @@ pub fn run(args: BatchArgs) -> Result<()> {
             window: Some(decode_window(jobs)),
             stacker: Some(&make),
             backend_reason: Some(&engine.reason),
+            serial_encode: true,
         },
     };
     let rows = run_stacks(&stacks, &ctx, jobs, &stop);
@@ -236,9 +237,10 @@ struct Ctx<'a> {
 }
 
 /// Runs the stacks on `jobs` worker threads, which take the next stack in
-/// name order until none is left or `stop` is set. Their decode, compute and
-/// encode run on the one rayon pool (a thread per core), so the stacks in
-/// flight overlap without oversubscribing the cores. Rows of stacks never
+/// name order until none is left or `stop` is set. Decode and compute run on
+/// the one rayon pool (a thread per core), so the stacks in flight overlap
+/// without oversubscribing the cores; each worker encodes its own outputs,
+/// so that waiting for the disk never idles a core. Rows of stacks never
 /// started are `not_run`.
 fn run_stacks(stacks: &[StackSpec], ctx: &Ctx, jobs: usize, stop: &AtomicBool) -> Vec<Row> {
     let n = stacks.len();
@@ -270,7 +272,8 @@ fn run_stacks(stacks: &[StackSpec], ctx: &Ctx, jobs: usize, stop: &AtomicBool) -
                 Err(mpsc::RecvTimeoutError::Disconnected) => break,
             }
             if !told && stop.load(Ordering::SeqCst) {
-                progress.line("interrupted: finishing the stacks in flight (again to abort)");
+                progress
+                    .line("interrupted: finishing the stacks in flight (Ctrl-C again to abort)");
                 told = true;
             }
         }
@@ -360,6 +363,7 @@ fn message(e: &anyhow::Error) -> String {
 /// `failed: NAME: error` line per failed stack either way.
 struct BatchProgress {
     bar: Option<ProgressBar>,
+    failed: std::cell::Cell<usize>,
 }
 
 impl BatchProgress {
@@ -374,7 +378,10 @@ impl BatchProgress {
             bar.set_message("batch");
             bar
         });
-        BatchProgress { bar }
+        BatchProgress {
+            bar,
+            failed: Default::default(),
+        }
     }
 
     fn line(&self, text: &str) {
@@ -391,6 +398,10 @@ impl BatchProgress {
         if row.status == Status::Failed {
             let error = row.error.as_deref().unwrap_or("unknown error");
             self.line(&format!("failed: {}: {error}", row.name));
+            self.failed.set(self.failed.get() + 1);
+            if let Some(bar) = &self.bar {
+                bar.set_message(format!("batch ({} failed)", self.failed.get()));
+            }
         }
     }
 }

@@ -10,6 +10,8 @@ use allfocus::io::{is_image_path, natural_cmp};
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
+use crate::cli::stack::SUMMARY_JSON;
+
 /// One stack of a batch.
 #[derive(Debug, Clone)]
 pub struct StackSpec {
@@ -108,7 +110,7 @@ fn scan_root(root: &Path, skip: &Path) -> Result<Vec<StackSpec>> {
             let kind = entry.file_type()?;
             if kind.is_dir() {
                 subdirs.push((path, rel.join(&name)));
-            } else if name == super::super::stack::SUMMARY_JSON {
+            } else if name == SUMMARY_JSON {
                 is_output = true;
             } else if (kind.is_file() || (kind.is_symlink() && path.is_file()))
                 && is_image_path(&path)

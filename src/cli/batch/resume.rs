@@ -6,10 +6,10 @@ use std::path::Path;
 use allfocus::io::{tmp_path, FrameSource};
 use serde_json::Value;
 
-use super::super::stack::{
+use super::discover::StackSpec;
+use crate::cli::stack::{
     StackOptions, AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
 };
-use super::discover::StackSpec;
 
 /// What an earlier run recorded of a stack that is up to date.
 pub struct Prior {
