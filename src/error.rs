@@ -52,6 +52,10 @@ pub enum Error {
         bytes: u64,
         limit: u64,
     },
+    /// The acquisition pipeline ([`crate::acquire::Pipeline`]) was closed, or
+    /// its worker thread ended; it accepts no more frames.
+    #[error("acquisition pipeline stopped: {0}")]
+    Stopped(String),
 }
 
 /// Shorthand used across the crate.

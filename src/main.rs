@@ -36,6 +36,8 @@ enum Command {
     Info(cli::info::InfoArgs),
     /// Render a synthetic sweep, stack it and write everything to a folder.
     Demo(cli::demo_cmd::DemoArgs),
+    /// Feed a simulated 1000 fps camera through the real-time front end.
+    Live(cli::live::LiveArgs),
     /// Render a simulated focal stack with its ground truth.
     Simulate(cli::simulate::SimulateArgs),
     /// Score a stack result against a simulated stack's ground truth.
@@ -64,6 +66,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => cli::bench::run(args),
         Command::Info(args) => cli::info::run(args),
         Command::Demo(args) => cli::demo_cmd::run(args),
+        Command::Live(args) => cli::live::run_live(&args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Eval(args) => cli::eval::run(args),
     };

@@ -15,6 +15,7 @@ pub mod demo;
 pub mod demo_cmd;
 pub mod eval;
 pub mod info;
+pub mod live;
 pub mod simulate;
 pub mod stack;
 

@@ -1,0 +1,327 @@
+//! The worker thread: takes frames off the ring in order, keeps the sharper of
+//! two frames on one plane, feeds the [`Stacker`] and delivers one result per
+//! sweep.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crossbeam_channel::{Receiver, Sender, TrySendError};
+
+use super::policy::add;
+use super::ring::{Item, Slot};
+use super::segment::{SweepDirection, SweepEnd};
+use super::{Shared, SweepResult};
+use crate::frame::{FrameView, PixelSlice};
+use crate::stack::{StackResult, Stacker};
+
+/// A cheap global sharpness score of a frame: the sum of absolute differences
+/// between horizontal and vertical neighbours on every other row (the green
+/// sample of RGB). Used only to choose between two frames of one plane
+/// ([`super::Duplicates::KeepSharper`]); about one add per pixel.
+pub fn global_sharpness(frame: FrameView<'_>) -> u64 {
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    match frame.pixels() {
+        PixelSlice::Gray8(s) => gradient_sum(s, w, h, 1, 0),
+        PixelSlice::Gray16(s) => gradient_sum(s, w, h, 1, 0),
+        PixelSlice::Rgb8(s) => gradient_sum(s, w, h, 3, 1),
+    }
+}
+
+fn gradient_sum<T: Copy + Into<u32>>(
+    s: &[T],
+    w: usize,
+    h: usize,
+    channels: usize,
+    c: usize,
+) -> u64 {
+    let row = w * channels;
+    let diff = |(&a, &b): (&T, &T)| a.into().abs_diff(b.into()) as u64;
+    let mut total = 0u64;
+    for y in (0..h).step_by(2) {
+        let here = &s[y * row..][..row];
+        let below = &s[(y + 1).min(h - 1) * row..][..row];
+        let samples = here[c..].iter().step_by(channels);
+        let vertical: u64 = samples
+            .clone()
+            .zip(below[c..].iter().step_by(channels))
+            .map(diff)
+            .sum();
+        let horizontal: u64 = samples.clone().zip(samples.skip(1)).map(diff).sum();
+        total += vertical + horizontal;
+    }
+    total
+}
+
+/// Where results go.
+pub(crate) enum Sink {
+    /// A bounded channel; when it is full the oldest unread result is dropped.
+    Channel {
+        tx: Sender<SweepResult>,
+        rx: Receiver<SweepResult>,
+        recycle: Receiver<StackResult>,
+    },
+    /// Called on the worker thread; the result's buffers are reused after.
+    Callback(Box<dyn FnMut(&SweepResult) + Send>),
+}
+
+/// The frame held back by one, so a second frame on its plane can replace it.
+struct Pending {
+    slot: Slot,
+    sharpness: Option<u64>,
+}
+
+/// The sweep the worker is assembling.
+struct Current {
+    sweep: u64,
+    pending: Option<Pending>,
+    first_at: Instant,
+    last_at: Instant,
+}
+
+pub(crate) struct Worker {
+    shared: Arc<Shared>,
+    stacker: Stacker,
+    min_planes: usize,
+    /// Hold each frame back by one ([`super::Duplicates::KeepSharper`]).
+    hold_back: bool,
+    sink: Sink,
+    current: Option<Current>,
+    /// A result whose buffers the next finish reuses.
+    spare: Option<StackResult>,
+}
+
+/// Marks the worker gone when its thread ends, however it ends, so that a
+/// blocked `push` wakes up and reports [`crate::Error::Stopped`].
+struct AliveGuard(Arc<Shared>);
+
+impl Drop for AliveGuard {
+    fn drop(&mut self) {
+        self.0.ring.lock().worker_alive = false;
+        self.0.ring.space.notify_all();
+    }
+}
+
+impl Worker {
+    pub fn new(
+        shared: Arc<Shared>,
+        stacker: Stacker,
+        min_planes: usize,
+        hold_back: bool,
+        sink: Sink,
+    ) -> Self {
+        Worker {
+            shared,
+            stacker,
+            min_planes,
+            hold_back,
+            sink,
+            current: None,
+            spare: None,
+        }
+    }
+
+    /// Runs until the pipeline closes and the ring is drained.
+    pub fn run(mut self) {
+        let _guard = AliveGuard(self.shared.clone());
+        while let Some(item) = self.shared.ring.next() {
+            match item {
+                Item::Frame(slot) => self.on_frame(slot),
+                Item::End {
+                    sweep,
+                    end,
+                    direction,
+                } => {
+                    if self.current.as_ref().is_some_and(|c| c.sweep == sweep) {
+                        self.finish(end, direction);
+                    }
+                }
+                Item::Discard { sweep, closing } => {
+                    if self.current.as_ref().is_some_and(|c| c.sweep == sweep) {
+                        self.discard(closing);
+                    }
+                }
+            }
+        }
+        // Every sweep gets an End or a Discard before closing; this is a
+        // safety net only.
+        if self.current.is_some() {
+            self.finish(SweepEnd::Closed, SweepDirection::Unknown);
+        }
+    }
+
+    fn on_frame(&mut self, slot: Slot) {
+        if let Some(c) = self.current.as_ref().filter(|c| c.sweep != slot.sweep) {
+            log::warn!("acquire: sweep {} had no end marker", c.sweep);
+            self.finish(SweepEnd::Reversal, SweepDirection::Unknown);
+        }
+        let cur = self.current.get_or_insert(Current {
+            sweep: slot.sweep,
+            pending: None,
+            first_at: slot.pushed_at,
+            last_at: slot.pushed_at,
+        });
+        cur.last_at = cur.last_at.max(slot.pushed_at);
+        if !self.hold_back {
+            // No frame can replace this one: stack it now.
+            self.stack(slot);
+            return;
+        }
+        let held = cur.pending.take();
+        let next = match held {
+            Some(mut p) if p.slot.plane == slot.plane => {
+                let kept = *p
+                    .sharpness
+                    .get_or_insert_with(|| global_sharpness(p.slot.frame.view()));
+                let new = global_sharpness(slot.frame.view());
+                add(&self.shared.counters.duplicates_replaced, 1);
+                if new > kept {
+                    self.shared.ring.give_back(p.slot.frame);
+                    Pending {
+                        slot,
+                        sharpness: Some(new),
+                    }
+                } else {
+                    self.shared.ring.give_back(slot.frame);
+                    p
+                }
+            }
+            Some(p) => {
+                self.stack(p.slot);
+                Pending {
+                    slot,
+                    sharpness: None,
+                }
+            }
+            None => Pending {
+                slot,
+                sharpness: None,
+            },
+        };
+        if let Some(cur) = self.current.as_mut() {
+            cur.pending = Some(next);
+        }
+    }
+
+    /// Feeds one frame to the stacker and returns its buffer to the ring.
+    fn stack(&mut self, slot: Slot) {
+        let c = &self.shared.counters;
+        match self.stacker.push(&slot.frame, slot.plane) {
+            Ok(()) => add(&c.frames_stacked, 1),
+            Err(e) => {
+                add(&c.discarded_frames, 1);
+                self.shared.worker_error(e);
+            }
+        }
+        self.shared.ring.give_back(slot.frame);
+    }
+
+    fn take_spare(&mut self) -> Option<StackResult> {
+        if let Some(r) = self.spare.take() {
+            return Some(r);
+        }
+        match &self.sink {
+            Sink::Channel { recycle, .. } => recycle.try_recv().ok(),
+            Sink::Callback(_) => None,
+        }
+    }
+
+    /// Finishes the stacker into a reused result when there is one.
+    fn finish_stacker(&mut self) -> Option<StackResult> {
+        let outcome = match self.take_spare() {
+            Some(mut out) => self.stacker.finish_into(&mut out).map(|()| out),
+            None => self.stacker.finish(),
+        };
+        match outcome {
+            Ok(out) => Some(out),
+            Err(e) => {
+                self.shared.worker_error(e);
+                None
+            }
+        }
+    }
+
+    /// Stacks the frame held back, finishes the sweep and delivers it.
+    fn finish(&mut self, end: SweepEnd, direction: SweepDirection) {
+        let Some(mut cur) = self.current.take() else {
+            return;
+        };
+        if let Some(p) = cur.pending.take() {
+            self.stack(p.slot);
+        }
+        let planes = self.stacker.planes_pushed();
+        if planes == 0 {
+            return;
+        }
+        let keep = planes >= self.min_planes;
+        let Some(result) = self.finish_stacker() else {
+            return;
+        };
+        if !keep {
+            add(&self.shared.counters.sweeps_discarded, 1);
+            self.spare = Some(result);
+            return;
+        }
+        let out = SweepResult {
+            sweep: cur.sweep,
+            direction,
+            end,
+            result,
+            first_frame_at: cur.first_at,
+            last_frame_at: cur.last_at,
+            ready_at: Instant::now(),
+        };
+        self.deliver(out);
+    }
+
+    fn deliver(&mut self, out: SweepResult) {
+        let c = &self.shared.counters;
+        add(&c.sweeps_out, 1);
+        match &mut self.sink {
+            Sink::Callback(f) => {
+                f(&out);
+                self.spare = Some(out.result);
+            }
+            Sink::Channel { tx, rx, .. } => {
+                let mut out = out;
+                // The worker holds a receiver, so the channel never
+                // disconnects; when it is full the oldest result goes.
+                while let Err(TrySendError::Full(back)) = tx.try_send(out) {
+                    out = back;
+                    if let Ok(old) = rx.try_recv() {
+                        add(&c.results_dropped, 1);
+                        self.spare = Some(old.result);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Drops the sweep in progress: the frame held back is not stacked and
+    /// the stacker is reset.
+    fn discard(&mut self, closing: bool) {
+        let Some(mut cur) = self.current.take() else {
+            return;
+        };
+        let c = &self.shared.counters;
+        if let Some(p) = cur.pending.take() {
+            add(
+                if closing {
+                    &c.discarded_frames
+                } else {
+                    &c.dropped_frames
+                },
+                1,
+            );
+            self.shared.ring.give_back(p.slot.frame);
+        }
+        if closing {
+            add(&c.sweeps_discarded, 1);
+        }
+        if self.stacker.planes_pushed() > 0 {
+            // The stacker has no reset; finishing into a spare result is one.
+            if let Some(r) = self.finish_stacker() {
+                self.spare = Some(r);
+            }
+        }
+    }
+}

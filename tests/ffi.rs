@@ -1,0 +1,257 @@
+//! The C ABI: the header is what cbindgen makes of src/ffi.rs, the C example
+//! builds with the system compiler against the cdylib and runs, and the
+//! functions reject bad input with codes rather than crashing.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::ptr;
+
+use allfocus::ffi::*;
+
+fn manifest() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `ALLFOCUS_BLESS=1` rewrites include/allfocus.h instead of comparing.
+#[test]
+fn header_matches_cbindgen_output() {
+    let root = manifest();
+    let config = cbindgen::Config::from_file(root.join("cbindgen.toml")).expect("cbindgen.toml");
+    let bindings = cbindgen::Builder::new()
+        .with_config(config)
+        .with_src(root.join("src/ffi.rs"))
+        .generate()
+        .expect("cbindgen could not generate the header from src/ffi.rs");
+    let mut fresh = Vec::new();
+    bindings.write(&mut fresh);
+    let path = root.join("include/allfocus.h");
+    if std::env::var_os("ALLFOCUS_BLESS").is_some() {
+        std::fs::write(&path, &fresh).expect("write include/allfocus.h");
+        return;
+    }
+    let current = std::fs::read(&path).unwrap_or_default();
+    assert!(
+        current == fresh,
+        "include/allfocus.h is stale (src/ffi.rs or cbindgen.toml changed): \
+         regenerate it with `ALLFOCUS_BLESS=1 cargo test --test ffi` and commit it"
+    );
+}
+
+fn cdylib_name() -> &'static str {
+    if cfg!(target_os = "macos") {
+        "liballfocus.dylib"
+    } else if cfg!(windows) {
+        "allfocus.dll"
+    } else {
+        "liballfocus.so"
+    }
+}
+
+/// The folder holding the cdylib that cargo built with the library for this
+/// test: target/<profile>/deps/ beside the test executable (`cargo test`),
+/// or target/<profile>/ where `cargo build` copies it.
+fn cdylib_dir() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let deps = exe.parent()?.to_path_buf();
+    let profile = deps.parent().map(Path::to_path_buf);
+    [Some(deps), profile]
+        .into_iter()
+        .flatten()
+        .find(|d| d.join(cdylib_name()).exists())
+}
+
+#[test]
+fn c_example_builds_and_runs() {
+    if Command::new("cc").arg("--version").output().is_err() {
+        println!("SKIP: no C compiler (`cc`) on PATH");
+        return;
+    }
+    if cfg!(windows) {
+        println!("SKIP: the C example's build line is for Unix");
+        return;
+    }
+    let root = manifest();
+    let lib_dir = cdylib_dir().unwrap_or_else(|| {
+        panic!(
+            "no {} beside the test executable or in target/<profile>/ \
+             (cargo builds it with the library: [lib] crate-type includes cdylib)",
+            cdylib_name()
+        )
+    });
+    let out_dir = tempfile::tempdir().unwrap();
+    let exe = out_dir.path().join("acquisition");
+    let rpath = format!("-Wl,-rpath,{}", lib_dir.display());
+    let build = Command::new("cc")
+        .args(["-std=c99", "-Wall", "-Wextra", "-Werror", "-O1"])
+        .arg("-I")
+        .arg(root.join("include"))
+        .arg(root.join("examples/c/acquisition.c"))
+        .arg("-L")
+        .arg(&lib_dir)
+        .args(["-lallfocus", &rpath, "-o"])
+        .arg(&exe)
+        .output()
+        .expect("run cc");
+    assert!(
+        build.status.success(),
+        "cc failed:\n{}",
+        String::from_utf8_lossy(&build.stderr)
+    );
+    // cargo's LD_LIBRARY_PATH for tests lists target/<profile>/ too, which
+    // would win over the rpath; point it at the cdylib just built.
+    let run = Command::new(&exe)
+        .env("LD_LIBRARY_PATH", &lib_dir)
+        .env("DYLD_LIBRARY_PATH", &lib_dir)
+        .output()
+        .expect("run the C example");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "the C example failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    println!("{stdout}");
+    let line = |prefix: &str| {
+        stdout
+            .lines()
+            .find(|l| l.starts_with(prefix))
+            .unwrap_or_else(|| panic!("no line starting {prefix:?} in:\n{stdout}"))
+            .to_string()
+    };
+    for (sweep, direction) in [(0, "up"), (1, "down")] {
+        let l = line(&format!("sweep {sweep} "));
+        assert!(l.contains(&format!("direction {direction}")), "{l}");
+        assert!(l.contains("planes 30/30"), "{l}");
+        let score: f64 = l.rsplit(' ').next().unwrap().parse().unwrap();
+        assert!(score > 0.95, "index maps disagree with the scene: {l}");
+    }
+    assert_eq!(
+        line("poll after close"),
+        format!("poll after close -> {AF_ERR_STOPPED}")
+    );
+    assert_eq!(
+        line("frames_in="),
+        "frames_in=60 stacked=60 dropped=0 sweeps_out=2"
+    );
+    assert!(line("push to a null pipeline").starts_with(&format!(
+        "push to a null pipeline -> {AF_ERR_NULL} (pipeline is a null pointer)"
+    )));
+    assert!(line("push after close").starts_with(&format!("push after close -> {AF_ERR_STOPPED}")));
+    assert!(line("push with a short stride").starts_with(&format!(
+        "push with a short stride -> {AF_ERR_INVALID} (invalid parameter: row stride"
+    )));
+    assert!(
+        line("create with width 0").starts_with(&format!("create with width 0 -> {AF_ERR_SIZE}"))
+    );
+    assert_eq!(line("done"), "done");
+}
+
+fn default_config() -> AfConfig {
+    let mut c = std::mem::MaybeUninit::<AfConfig>::uninit();
+    // SAFETY: a valid pointer to writable memory.
+    assert_eq!(
+        unsafe { af_config_default(c.as_mut_ptr(), 32, 24, AF_FORMAT_GRAY16, 10, 20.0) },
+        AF_OK
+    );
+    // SAFETY: af_config_default initialised it.
+    unsafe { c.assume_init() }
+}
+
+fn last_error() -> String {
+    // SAFETY: af_last_error returns a valid NUL-terminated string.
+    unsafe { std::ffi::CStr::from_ptr(af_last_error()) }
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn null_and_invalid_arguments_return_codes() {
+    // SAFETY: every call passes null or valid pointers, as the ABI allows.
+    unsafe {
+        assert_eq!(
+            af_config_default(ptr::null_mut(), 1, 1, 0, 1, 1.0),
+            AF_ERR_NULL
+        );
+        assert!(last_error().contains("null"));
+        let mut handle: *mut AfPipeline = ptr::null_mut();
+        assert_eq!(af_pipeline_create(ptr::null(), &mut handle), AF_ERR_NULL);
+        assert!(handle.is_null());
+        let mut bad = default_config();
+        bad.format = 7;
+        assert_eq!(af_pipeline_create(&bad, &mut handle), AF_ERR_INVALID);
+        assert!(last_error().contains("pixel format 7"), "{}", last_error());
+        let mut bad = default_config();
+        bad.back_pressure = 3;
+        assert_eq!(af_pipeline_create(&bad, &mut handle), AF_ERR_INVALID);
+        let mut bad = default_config();
+        bad.ring_frames = 2;
+        assert_eq!(af_pipeline_create(&bad, &mut handle), AF_ERR_INVALID);
+        let mut bad = default_config();
+        bad.swing_um = f32::NAN;
+        assert_eq!(af_pipeline_create(&bad, &mut handle), AF_ERR_INVALID);
+        assert!(handle.is_null());
+        let mut out = std::mem::zeroed::<AfResult>();
+        assert_eq!(af_pipeline_poll(ptr::null_mut(), &mut out), AF_ERR_NULL);
+        assert_eq!(af_pipeline_wait(ptr::null_mut(), 0, &mut out), AF_ERR_NULL);
+        assert_eq!(
+            af_pipeline_stats(ptr::null_mut(), ptr::null_mut()),
+            AF_ERR_NULL
+        );
+        assert_eq!(af_pipeline_close(ptr::null_mut()), AF_ERR_NULL);
+        assert_eq!(af_pipeline_end_sweep(ptr::null_mut()), AF_ERR_NULL);
+        af_pipeline_destroy(ptr::null_mut());
+    }
+}
+
+#[test]
+fn gray16_frames_round_trip_through_the_abi() {
+    let config = default_config();
+    let (w, h) = (config.width as usize, config.height as usize);
+    // SAFETY: valid pointers throughout; the handle is destroyed once.
+    unsafe {
+        let mut p: *mut AfPipeline = ptr::null_mut();
+        assert_eq!(af_pipeline_create(&config, &mut p), AF_OK);
+        // Rows of 32 u16 padded to 70 bytes; plane k is brightest noise at k = 6.
+        let stride = 70;
+        let d = config.swing_um / config.planes as f32;
+        let mut buf = vec![0u8; stride * h];
+        for k in 0..config.planes {
+            for y in 0..h {
+                for x in 0..w {
+                    let amp = if k == 6 { 3000 } else { 100 * k as u16 };
+                    let v: u16 = 20000 + if (x + y) % 2 == 0 { amp } else { 0 };
+                    buf[y * stride + 2 * x..][..2].copy_from_slice(&v.to_ne_bytes());
+                }
+            }
+            let z = (k as f32 + 0.5) * d;
+            assert_eq!(
+                af_pipeline_push(p, buf.as_ptr(), buf.len(), stride, z),
+                AF_OK
+            );
+        }
+        let mut r = std::mem::zeroed::<AfResult>();
+        assert_eq!(af_pipeline_wait(p, 10_000, &mut r), AF_OK);
+        assert_eq!((r.width, r.height, r.planes_pushed), (32, 24, 10));
+        assert_eq!(r.format, AF_FORMAT_GRAY16);
+        assert_eq!(r.aif_bytes, w * h * 2);
+        assert_eq!(r.end, AF_END_COMPLETE);
+        let index = std::slice::from_raw_parts(r.index, w * h);
+        assert!(index.iter().all(|&k| k == 6), "{:?}", &index[..8]);
+        // Too short a buffer is an error, not a read past its end.
+        assert_eq!(
+            af_pipeline_push(p, buf.as_ptr(), 10, stride, 1.0),
+            AF_ERR_SIZE
+        );
+        assert!(last_error().contains("samples") || last_error().contains("bytes"));
+        // Out of range: dropped, not an error.
+        assert_eq!(
+            af_pipeline_push(p, buf.as_ptr(), buf.len(), stride, -50.0),
+            AF_DROPPED
+        );
+        let mut s = AfStats::default();
+        assert_eq!(af_pipeline_stats(p, &mut s), AF_OK);
+        assert_eq!((s.frames_in, s.frames_stacked, s.out_of_range), (11, 10, 1));
+        assert_eq!(af_pipeline_poll(p, &mut r), AF_NO_RESULT);
+        af_pipeline_destroy(p);
+    }
+}
