@@ -614,7 +614,12 @@ mod tests {
             .validate(&module)
             .unwrap();
         }
-        let src = iqm_source(&StackConfig::new(9, 9, PixelFormat::Gray8, 3).sweep_params());
+        // The paper's 3×3 / 5×5 window (the default is wider).
+        let src = iqm_source(
+            &StackConfig::new(9, 9, PixelFormat::Gray8, 3)
+                .with_focus(FocusParams::PAPER)
+                .sweep_params(),
+        );
         for line in [
             "const MAX_WR: u32 = 3u;",
             "const MAX_WC: u32 = 10u;",

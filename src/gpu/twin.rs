@@ -812,7 +812,8 @@ mod tests {
 
     #[test]
     fn tiny_bindings_make_several_bands() {
-        let config = StackConfig::new(21, 40, PixelFormat::Gray8, 3);
+        // The paper's 5×5 window: the limits below are sized for its halo.
+        let config = StackConfig::new(21, 40, PixelFormat::Gray8, 3).with_focus(FocusParams::PAPER);
         let plan = Plan::new(&config, &limits(3000, 8)).unwrap();
         assert!(plan.bands.len() > 2, "{} bands", plan.bands.len());
         let rows: u32 = plan.bands.iter().map(|b| b.rows).sum();
