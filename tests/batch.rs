@@ -384,6 +384,12 @@ fn resume_after_a_killed_run_gives_the_uninterrupted_outputs() {
     assert!(o.status.success());
     let rep = report(&out.join("batch.json"));
     assert_eq!(rep["counts"]["ok"].as_u64(), Some(names.len() as u64));
+    changed.extend(["--measure", "mlap"]);
+    let o = allfocus(&changed);
+    assert!(o.status.success());
+    let rep = report(&out.join("batch.json"));
+    assert_eq!(rep["counts"]["ok"].as_u64(), Some(names.len() as u64));
+    assert_eq!(rep["parameters"]["measure"], "mlap");
 }
 
 #[cfg(unix)]
@@ -404,8 +410,9 @@ fn interrupt_finishes_the_stacks_in_flight_and_records_the_rest() {
         "1",
     ]);
     wait_for_outputs(&mut child, &out, 5);
-    let sent = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+    // The shell's builtin `kill`: no procps needed.
+    let sent = Command::new("sh")
+        .args(["-c", &format!("kill -INT {}", child.id())])
         .status()
         .unwrap();
     assert!(sent.success());

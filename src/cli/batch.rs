@@ -127,6 +127,7 @@ pub fn run(args: BatchArgs) -> Result<()> {
         adapter: engine.adapter.clone(),
         backend_reason: engine.reason.clone(),
         parameters: BatchParameters {
+            measure: opts.measure,
             dispersion_radius: opts.focus.dispersion_radius,
             area_radius: opts.focus.area_radius,
             swing_um: opts.swing_um,

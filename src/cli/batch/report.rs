@@ -6,6 +6,7 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use allfocus::focus::FocusMeasure;
 use allfocus::io::{natural_cmp, write_atomic};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -83,6 +84,7 @@ pub struct ShardInfo {
 /// The stacking parameters, as given (`swing_um` null = 1 µm per plane).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BatchParameters {
+    pub measure: FocusMeasure,
     pub dispersion_radius: u32,
     pub area_radius: u32,
     pub swing_um: Option<f32>,

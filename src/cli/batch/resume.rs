@@ -19,7 +19,8 @@ pub struct Prior {
 }
 
 /// `Some` when `out/summary.json` exists and (1) its parameters equal
-/// `opts` (the SWING after its default of 1 µm per plane), (2) it lists the
+/// `opts` (measure, radii, direction, and the SWING after its default of
+/// 1 µm per plane), (2) it lists the
 /// same input file names in the same order as the stack has now, each last
 /// modified before `summary.json` was written, and (3) every output it lists
 /// exists. The backend is not compared: both give the same results.
@@ -30,7 +31,8 @@ pub fn up_to_date(spec: &StackSpec, out: &Path, opts: &StackOptions) -> Option<P
     let planes = v["planes"].as_u64()? as usize;
     let p = &v["parameters"];
     let swing = opts.swing_um.unwrap_or(planes as f32);
-    let same = p["dispersion_radius"].as_u64()? == u64::from(opts.focus.dispersion_radius)
+    let same = p["measure"] == serde_json::to_value(opts.measure).ok()?
+        && p["dispersion_radius"].as_u64()? == u64::from(opts.focus.dispersion_radius)
         && p["area_radius"].as_u64()? == u64::from(opts.focus.area_radius)
         && p["descending"].as_bool()? == opts.descending
         && p["swing_um"].as_f64()? as f32 == swing;
