@@ -568,7 +568,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                         finalize_pixel(p, plane, iqm, un(l), un(r), sum as u32, (sum >> 32) as u32);
                     let i = row.start + x;
                     o.index[i] = plane as u16;
-                    o.height[i] = heights[plane as usize % heights.len()];
+                    o.height[i] = heights[(plane as usize).min(heights.len() - 1)];
                     o.peak[i] = iqm;
                     o.depth[i] = f.depth_um;
                     o.confidence[i] = f.confidence;
