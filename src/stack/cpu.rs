@@ -662,47 +662,33 @@ trait Pix: Copy + Default + Send + Sync + 'static {
     fn into_pixels(v: Vec<Self>) -> Pixels;
 }
 
-impl Pix for u8 {
-    #[inline(always)]
-    fn blend(mask: u32, new: Self, old: Self) -> Self {
-        let m = mask as u8;
-        (new & m) | (old & !m)
-    }
-    #[inline(always)]
-    fn from_u32(v: u32) -> Self {
-        v as u8
-    }
-    fn take(pixels: &mut Pixels) -> Vec<Self> {
-        match pixels {
-            Pixels::Gray8(v) => std::mem::take(v),
-            _ => Vec::new(),
+/// The grey AIF stores: the pixel type and its [`Pixels`] variant.
+macro_rules! grey_pix {
+    ($t:ty, $variant:ident) => {
+        impl Pix for $t {
+            #[inline(always)]
+            fn blend(mask: u32, new: Self, old: Self) -> Self {
+                let m = mask as $t;
+                (new & m) | (old & !m)
+            }
+            #[inline(always)]
+            fn from_u32(v: u32) -> Self {
+                v as $t
+            }
+            fn take(pixels: &mut Pixels) -> Vec<Self> {
+                match pixels {
+                    Pixels::$variant(v) => std::mem::take(v),
+                    _ => Vec::new(),
+                }
+            }
+            fn into_pixels(v: Vec<Self>) -> Pixels {
+                Pixels::$variant(v)
+            }
         }
-    }
-    fn into_pixels(v: Vec<Self>) -> Pixels {
-        Pixels::Gray8(v)
-    }
+    };
 }
-
-impl Pix for u16 {
-    #[inline(always)]
-    fn blend(mask: u32, new: Self, old: Self) -> Self {
-        let m = mask as u16;
-        (new & m) | (old & !m)
-    }
-    #[inline(always)]
-    fn from_u32(v: u32) -> Self {
-        v as u16
-    }
-    fn take(pixels: &mut Pixels) -> Vec<Self> {
-        match pixels {
-            Pixels::Gray16(v) => std::mem::take(v),
-            _ => Vec::new(),
-        }
-    }
-    fn into_pixels(v: Vec<Self>) -> Pixels {
-        Pixels::Gray16(v)
-    }
-}
+grey_pix!(u8, Gray8);
+grey_pix!(u16, Gray16);
 
 impl Pix for u32 {
     #[inline(always)]
