@@ -73,7 +73,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", cli::one_line(&message(&e)));
+            eprintln!("error: {}", cli::one_line(&cli::message(&e)));
             ExitCode::FAILURE
         }
     }
@@ -91,23 +91,6 @@ fn usage_error(e: clap::Error) -> ExitCode {
     let line = line.strip_prefix("error: ").unwrap_or(&line);
     eprintln!("error: {line} (see --help)");
     ExitCode::from(2)
-}
-
-/// The error and its causes, "outer: inner", skipping a cause whose text the
-/// message already holds (many errors print their source themselves).
-fn message(e: &anyhow::Error) -> String {
-    let mut out = String::new();
-    for cause in e.chain() {
-        let text = cause.to_string();
-        if out.contains(&text) {
-            continue;
-        }
-        if !out.is_empty() {
-            out.push_str(": ");
-        }
-        out.push_str(&text);
-    }
-    out
 }
 
 /// Mesa's Vulkan drivers print "XDG_RUNTIME_DIR is invalid or not set" when

@@ -337,27 +337,10 @@ fn run_one(spec: &StackSpec, ctx: &Ctx) -> Row {
         Err(e) => {
             row.status = Status::Failed;
             row.total_s = Some(start.elapsed().as_secs_f64());
-            row.error = Some(one_line(&message(&e)));
+            row.error = Some(one_line(&super::message(&e)));
         }
     }
     row
-}
-
-/// The error and its causes, "outer: inner", skipping a cause whose text is
-/// already there (as the `error:` line of `main` does).
-fn message(e: &anyhow::Error) -> String {
-    let mut out = String::new();
-    for cause in e.chain() {
-        let text = cause.to_string();
-        if out.contains(&text) {
-            continue;
-        }
-        if !out.is_empty() {
-            out.push_str(": ");
-        }
-        out.push_str(&text);
-    }
-    out
 }
 
 /// One progress bar for the batch, on stderr when it is a terminal; a

@@ -54,6 +54,23 @@ pub fn backend_name(b: Backend) -> &'static str {
     }
 }
 
+/// The error and its causes, "outer: inner", skipping a cause whose text the
+/// message already holds (many errors print their source themselves).
+pub fn message(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 /// Joins the lines of a message into one (wgpu errors span several).
 pub fn one_line(s: &str) -> String {
     s.lines()
