@@ -31,7 +31,9 @@ fn main() -> Result<(), allfocus::Error> {
             }
         })
         .collect();
-    let config = StackConfig::new(size, size, format, planes);
+    // The paper's 5×5 window, as `allfocus bench` and docs/performance.md use.
+    let config =
+        StackConfig::new(size, size, format, planes).with_focus(allfocus::FocusParams::PAPER);
     let mut s = Stacker::new(config, Backend::Cpu)?;
     let mut out = {
         for (k, f) in frames.iter().enumerate() {
