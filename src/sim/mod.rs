@@ -219,6 +219,21 @@ impl SimConfig {
         }
     }
 
+    /// The pixel grid of the frames.
+    pub fn grid(&self) -> Grid {
+        Grid {
+            width: self.width as usize,
+            height: self.height as usize,
+            um_per_px: self.optics.um_per_px(),
+        }
+    }
+
+    /// z of the last focal plane, (N−1)·d: the scene's reachable depths are
+    /// `[0, z_top]`.
+    pub fn z_top_um(&self) -> f64 {
+        (self.planes() as f64 - 1.0) * self.plane_um()
+    }
+
     /// The depth slice spacing the renderer uses.
     pub fn effective_slice_um(&self) -> f64 {
         self.slice_um
@@ -325,17 +340,29 @@ impl SimStack {
     }
 }
 
-/// Renders the focal stack and its ground truth.
+/// Renders the focal stack and its ground truth, the scene laid out from
+/// `cfg.scene` and `cfg.seed`.
 pub fn render(cfg: &SimConfig) -> Result<SimStack> {
     cfg.validate()?;
-    let grid = Grid {
-        width: cfg.width as usize,
-        height: cfg.height as usize,
-        um_per_px: cfg.optics.um_per_px(),
-    };
+    let model = layout(cfg);
+    render_model(cfg, &model)
+}
+
+/// The scene `cfg` lays out from its seed (what [`render`] draws), for a
+/// caller that moves its objects and renders it with [`render_model`].
+pub fn layout(cfg: &SimConfig) -> scene::SceneModel {
+    scene::build(cfg, &cfg.grid(), sweep::schedule(cfg).z_top())
+}
+
+/// Renders the focal stack of a scene the caller laid out (a simulated rig
+/// that places its fingers where its piezos put them), through the optics,
+/// camera and sweep of `cfg`; `cfg.scene` and `cfg.seed`'s layout are not
+/// used, the seed still drives the noise and vibration.
+pub fn render_model(cfg: &SimConfig, model: &scene::SceneModel) -> Result<SimStack> {
+    cfg.validate()?;
+    let grid = cfg.grid();
     let sweep = sweep::schedule(cfg);
     let z_top = sweep.z_top();
-    let model = scene::build(cfg, &grid, z_top);
     let step = cfg.effective_slice_um();
     let illumination = model.illumination.image(&grid);
 
@@ -411,7 +438,7 @@ pub fn render(cfg: &SimConfig) -> Result<SimStack> {
         .camera
         .expose(&img, cfg.width, cfg.height, cfg.bit_depth, None)?;
     let (depth_um, depth_mask) = truth_depth(&truth_layers, &grid, z_top);
-    let truth = make_truth(cfg, &sweep, &model, aif, depth_um, depth_mask);
+    let truth = make_truth(cfg, &sweep, model, aif, depth_um, depth_mask);
     Ok(SimStack {
         config: cfg.clone(),
         frames,

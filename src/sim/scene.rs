@@ -493,9 +493,11 @@ impl Object {
 /// The smooth illumination of the background: vignetting and a slow drift.
 #[derive(Debug, Clone)]
 pub struct Illumination {
-    seed: u64,
-    vignetting: f64,
-    drift: f64,
+    pub seed: u64,
+    /// Relative fall-off of the brightness from the centre to the corners.
+    pub vignetting: f64,
+    /// Amplitude of the slow value-noise drift of the brightness.
+    pub drift: f64,
 }
 
 impl Illumination {
@@ -540,7 +542,9 @@ impl SceneModel {
     }
 }
 
-fn glass(
+/// A glass element of `kind` with a seeded tip radius, taper and width and an
+/// inclination drawn from `inclination` (degrees).
+pub fn glass(
     name: &str,
     kind: GlassKind,
     tip: [f64; 3],
