@@ -56,6 +56,16 @@ pub enum Error {
     /// its worker thread ended; it accepts no more frames.
     #[error("acquisition pipeline stopped: {0}")]
     Stopped(String),
+    /// Localisation found no object of the kind asked for (no finger in
+    /// view, a circle cut by the border, too few lines): a result, not a
+    /// guess.
+    #[error("not found: {0}")]
+    NotFound(String),
+    /// A device of the rig (focus drive, camera, piezo, stage) failed or did
+    /// not do what it was told (a piezo that does not move, a tip lost from
+    /// view).
+    #[error("device error: {0}")]
+    Device(String),
 }
 
 /// Shorthand used across the crate.

@@ -29,6 +29,7 @@ pub mod focus;
 pub mod frame;
 pub mod gpu;
 pub mod io;
+pub mod locate;
 pub mod sim;
 pub mod stack;
 
