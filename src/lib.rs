@@ -32,6 +32,7 @@ pub mod io;
 pub mod locate;
 pub mod sim;
 pub mod stack;
+pub mod vision;
 
 pub use error::{Error, Result};
 pub use focus::FocusParams;
