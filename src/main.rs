@@ -42,6 +42,10 @@ enum Command {
     Simulate(cli::simulate::SimulateArgs),
     /// Score a stack result against a simulated stack's ground truth.
     Eval(cli::eval::EvalArgs),
+    /// Locate finger tips, needles, a pipette and microspheres in 3D from one sweep.
+    Locate(cli::locate::LocateArgs),
+    /// Track a simulated micro hand sweep after sweep (LTPM in a predicted window).
+    Track(cli::track::TrackArgs),
 }
 
 fn main() -> ExitCode {
@@ -69,6 +73,8 @@ fn main() -> ExitCode {
         Command::Live(args) => cli::live::run_live(&args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Eval(args) => cli::eval::run(args),
+        Command::Locate(args) => cli::locate::run(args),
+        Command::Track(args) => cli::track::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -16,8 +16,10 @@ pub mod demo_cmd;
 pub mod eval;
 pub mod info;
 pub mod live;
+pub mod locate;
 pub mod simulate;
 pub mod stack;
+pub mod track;
 
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};

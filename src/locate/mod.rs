@@ -116,6 +116,9 @@ pub(crate) fn not_found(what: impl Into<String>) -> Error {
 }
 
 pub mod ltpm;
+pub mod overlay;
 pub mod silhouette;
 pub mod spheres;
 pub mod template;
+pub mod track;
+pub mod zfocus;

@@ -1,20 +1,55 @@
-//! Paper A §V.A: a tip template taken once; per focal image the NCC maximum
-//! gives (X, Y) and a temporary Z, then the partial-image IQM gives Z.
+//! Paper A §V.A: tip detection by template matching during calibration.
+//!
+//! 1. A template of the glass tip is taken once, before calibration
+//!    ([`TipTemplate::capture`]).
+//! 2. The focal images of a sweep are acquired.
+//! 3. The template is matched in each image by normalised cross-correlation;
+//!    the image with the largest correlation gives (X, Y) and a temporary Z.
+//! 4. The partial images centred on (X, Y) are cut from every focal image;
+//! 5. their partial-image IQM gives Z ([`super::zfocus`]).
+//!
+//! Matching all of every 512² focal image would cost a full-image NCC per
+//! plane; instead the template is first matched over the whole AIF image
+//! (all in focus, so it matches best there), and each focal image is then
+//! searched only within `search_margin_px` of that placement. Step 3's
+//! result is the same whenever the tip lies within the margin of its AIF
+//! position in every image, which holds for a static tip (the sweep takes a
+//! few tens of ms).
 
-use super::{not_found, Geometry, Tip};
-use crate::error::Result;
+use super::zfocus::focus_curve;
+use super::{not_found, Geometry, Method, Tip};
+use crate::error::{Error, Result};
+use crate::focus::FocusParams;
 use crate::frame::Frame;
+use crate::vision::{self, GrayImage, Rect};
 
 /// Options of the template method.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TemplateParams {
     /// Half side of the template, pixels (the template is `2h+1` square).
     pub half_size_px: u32,
+    /// How far from the AIF match each focal image is searched, pixels.
+    pub search_margin_px: u32,
+    /// Lowest NCC score accepted as the tip.
+    pub min_score: f32,
+    /// Half side of the partial image for z, pixels.
+    pub window_half_px: u32,
+    /// IQM of the partial images (paper A: a 5×5 area).
+    pub focus: FocusParams,
+    /// Where to match in the AIF image (the whole image when `None`).
+    pub search: Option<Rect>,
 }
 
 impl Default for TemplateParams {
     fn default() -> Self {
-        TemplateParams { half_size_px: 16 }
+        TemplateParams {
+            half_size_px: 16,
+            search_margin_px: 6,
+            min_score: 0.5,
+            window_half_px: 8,
+            focus: FocusParams::PAPER,
+            search: None,
+        }
     }
 }
 
@@ -22,31 +57,111 @@ impl Default for TemplateParams {
 #[derive(Debug, Clone)]
 pub struct TipTemplate {
     pub name: String,
-    pub image: Frame,
+    pub image: GrayImage,
     /// Where the tip lies inside the template, pixels.
     pub tip_offset_px: [f64; 2],
 }
 
 impl TipTemplate {
-    /// Cuts the template around `tip_px` of `image` (an AIF or in-focus frame).
+    /// Cuts the template around `tip_px` of `image` (an AIF image), clipped
+    /// to the image; the tip need not be at its centre near a border.
     pub fn capture(
         name: &str,
         image: &Frame,
         tip_px: [f64; 2],
         params: &TemplateParams,
     ) -> Result<TipTemplate> {
-        let _ = (name, image, tip_px, params);
-        Err(not_found("template method: not implemented yet"))
+        let gray = vision::to_gray8(image);
+        let (w, h) = (gray.width() as i64, gray.height() as i64);
+        let half = params.half_size_px as i64;
+        if half < 2 || 2 * half + 1 > w.min(h) {
+            return Err(Error::InvalidParameter(format!(
+                "template half size {half} px does not fit a {w}x{h} image (2..)"
+            )));
+        }
+        if !(tip_px[0] >= 0.0 && tip_px[1] >= 0.0 && tip_px[0] < w as f64 && tip_px[1] < h as f64) {
+            return Err(Error::InvalidParameter(format!(
+                "template: tip {tip_px:?} lies outside the {w}x{h} image"
+            )));
+        }
+        let side = 2 * half + 1;
+        let x0 = (tip_px[0].round() as i64 - half).clamp(0, w - side);
+        let y0 = (tip_px[1].round() as i64 - half).clamp(0, h - side);
+        let cut = image::imageops::crop_imm(&gray, x0 as u32, y0 as u32, side as u32, side as u32)
+            .to_image();
+        Ok(TipTemplate {
+            name: name.to_string(),
+            image: cut,
+            tip_offset_px: [tip_px[0] - x0 as f64, tip_px[1] - y0 as f64],
+        })
     }
 }
 
-/// Locates the template's tip in a sweep (`frames` in plane order).
+/// Locates the template's tip in a sweep (`frames` in plane order, `aif`
+/// their AIF image).
 pub fn locate_with_template(
     template: &TipTemplate,
+    aif: &Frame,
     frames: &[Frame],
     geom: &Geometry,
     params: &TemplateParams,
 ) -> Result<Tip> {
-    let _ = (template, frames, geom, params);
-    Err(not_found("template method: not implemented yet"))
+    geom.validate()?;
+    if frames.is_empty() {
+        return Err(Error::EmptyStack);
+    }
+    let gray = vision::to_gray8(aif);
+    let coarse = vision::best_match(&vision::match_template_ncc(
+        &gray,
+        &template.image,
+        params.search,
+    )?)
+    .ok_or_else(|| not_found("template: no placement in the AIF image"))?;
+    if coarse.score < params.min_score {
+        return Err(not_found(format!(
+            "template: best NCC {:.2} in the AIF image is below {:.2}: tip not in view",
+            coarse.score, params.min_score
+        )));
+    }
+    let (tw, th) = (template.image.width(), template.image.height());
+    let m = params.search_margin_px;
+    let window = Rect::new(
+        coarse.x.saturating_sub(m),
+        coarse.y.saturating_sub(m),
+        tw + 2 * m,
+        th + 2 * m,
+    );
+    // Step 3: the focal image with the best correlation.
+    let best = {
+        use rayon::prelude::*;
+        frames
+            .par_iter()
+            .enumerate()
+            .map(|(k, f)| {
+                let map = vision::match_template_ncc(
+                    &vision::to_gray8(f),
+                    &template.image,
+                    Some(window),
+                )?;
+                Ok((k, vision::best_match(&map)))
+            })
+            .collect::<Result<Vec<_>>>()?
+    };
+    let (_, m) = best
+        .into_iter()
+        .filter_map(|(k, m)| m.map(|m| (k, m)))
+        .max_by(|a, b| a.1.score.total_cmp(&b.1.score).then(b.0.cmp(&a.0)))
+        .ok_or_else(|| not_found("template: no placement in the focal images"))?;
+    let tip_px = m.locate(template.tip_offset_px[0], template.tip_offset_px[1]);
+    // Steps 4–5: Z from the partial images at (X, Y).
+    let curve = focus_curve(frames, tip_px, params.window_half_px, &params.focus, geom)?;
+    let xy = geom.px_to_um(tip_px);
+    Ok(Tip {
+        name: template.name.clone(),
+        tip_um: [xy[0], xy[1], curve.z_um],
+        tip_px,
+        inclination_deg: None,
+        method: Method::Template,
+        confidence: (m.score as f64).clamp(0.0, 1.0),
+    })
 }
