@@ -16,7 +16,7 @@ use allfocus::locate::ltpm::{self, LtpmParams, LtpmReport};
 use allfocus::locate::silhouette::{self, SilhouetteParams};
 use allfocus::locate::spheres::{self, SphereParams};
 use allfocus::locate::template::{self, TemplateParams, TipTemplate};
-use allfocus::locate::{overlay, Geometry, SphereFound, Tip};
+use allfocus::locate::{overlay, Geometry, Layout, SphereFound, Tip};
 use allfocus::{Backend, FocusParams, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
@@ -330,7 +330,13 @@ pub fn run(args: LocateArgs) -> Result<()> {
                 let frames = sweep.frames.as_deref().context(
                     "the silhouette and template methods need the focal images, not a stack result folder",
                 )?;
-                let params = SilhouetteParams::default();
+                let params = SilhouetteParams {
+                    layout: match layout {
+                        LayoutArg::Horizontal => Layout::Horizontal,
+                        LayoutArg::Vertical => Layout::Vertical,
+                    },
+                    ..SilhouetteParams::default()
+                };
                 let tips = silhouette::locate_needles(&result.aif, frames, &geom, &params);
                 if method == MethodArg::Template {
                     // The template is taken once from the silhouette tip

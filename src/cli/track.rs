@@ -87,10 +87,14 @@ pub struct TrackSummary {
     pub tolerance_um: f64,
     /// Time of LTPM's search per sweep, ms.
     pub search_ms: Percentiles,
-    /// Of the fingers found, the fraction matched with three lines (Table 2).
+    /// Of the fingers found, the fraction matched with three lines (Table 2)
+    /// rather than four (Table 1).
     pub three_line_fraction: f64,
-    /// Of the fingers whose group held exactly three lines, the fraction
-    /// whose pattern matched a row of Table 2.
+    /// Of the line groups (one per finger per sweep), the fraction holding
+    /// exactly three lines (paper B §5.1: 58 %)…
+    pub three_line_groups_fraction: f64,
+    /// …and of those, the fraction whose pattern matched a row of Table 2
+    /// (paper B: 93 %).
     pub three_line_table2_fraction: f64,
     /// Tip errors over the tracked fingers, µm.
     pub xy_error_rms_um: f64,
@@ -178,6 +182,7 @@ pub fn run(args: TrackArgs) -> Result<()> {
         });
         if sweep + 1 == args.frames {
             let mut img = overlay::base(&result.aif);
+            overlay::draw_lines(&mut img, &step.lines);
             overlay::draw_tips(&mut img, &step.tips);
             last_overlay = Some(img);
         }
@@ -198,8 +203,12 @@ pub fn run(args: TrackArgs) -> Result<()> {
         .flat_map(|s| &s.lines_per_finger)
         .filter(|&&c| c == 3)
         .count();
-    let groups3: usize = steps.iter().map(|s| s.three_line_fingers).sum();
-    let groups3_t2: usize = steps.iter().map(|s| s.three_line_table2).sum();
+    let groups: Vec<_> = steps.iter().flat_map(|s| &s.groups).collect();
+    let groups3: Vec<_> = groups.iter().filter(|g| g.lines == 3).collect();
+    let groups3_t2 = groups3
+        .iter()
+        .filter(|g| g.matched.is_some_and(|m| m.count == 3))
+        .count();
     let ok: Vec<&(f64, f64)> = errors.iter().filter(|e| e.0 <= args.tolerance).collect();
     let rms = |f: &dyn Fn(&(f64, f64)) -> f64| {
         (ok.iter().map(|e| f(e).powi(2)).sum::<f64>() / ok.len().max(1) as f64).sqrt()
@@ -214,7 +223,8 @@ pub fn run(args: TrackArgs) -> Result<()> {
         tolerance_um: args.tolerance,
         search_ms: Percentiles::of(&mut rows.iter().map(|r| r.search_ms).collect::<Vec<_>>()),
         three_line_fraction: three as f64 / fingers_found.max(1) as f64,
-        three_line_table2_fraction: groups3_t2 as f64 / groups3.max(1) as f64,
+        three_line_groups_fraction: groups3.len() as f64 / groups.len().max(1) as f64,
+        three_line_table2_fraction: groups3_t2 as f64 / groups3.len().max(1) as f64,
         xy_error_rms_um: rms(&|e| e.0),
         z_error_rms_um: rms(&|e| e.1),
         z_error_mean_um: ok.iter().map(|e| e.1).sum::<f64>() / ok.len().max(1) as f64,
@@ -276,8 +286,9 @@ pub fn run(args: TrackArgs) -> Result<()> {
         summary.z_error_rms_um
     );
     say!(
-        "three lines for {:.1} % of the fingers found; {:.1} % of three-line groups matched Table 2",
+        "matched with three lines (Table 2) for {:.1} % of the fingers found; {:.1} % of line groups held three lines, {:.1} % of those matched Table 2",
         100.0 * summary.three_line_fraction,
+        100.0 * summary.three_line_groups_fraction,
         100.0 * summary.three_line_table2_fraction
     );
     if args.json {

@@ -19,7 +19,8 @@
 //! 4. The tip (§3.1.3): y of the topmost end point of the finger's matched
 //!    lines; x from the inner lines L2, L3 at that y (their mean when both).
 //! 5. Depth and inclination (§3.1.4): HEIGHT values (z = H·SWING/256,
-//!    Eq. 1) of the `fit_px` pixels at the tip end of each inner line, a
+//!    Eq. 1; or the sub-plane depth map, [`LtpmParams::z_source`]) of the
+//!    `fit_px` pixels at the tip end of each inner line, a
 //!    least-squares line z(s) over the distance s from the tip; the inner line
 //!    with the smaller regression error gives the tip's z (the fit at s = 0)
 //!    and the inclination atan(dz/ds) to the object plane.
@@ -32,7 +33,7 @@
 //! the method reports [`crate::Error::NotFound`]; use the silhouette or
 //! template method there.
 
-use super::{not_found, Geometry, Method, Tip};
+use super::{not_found, Geometry, Method, Tip, ZSource};
 use crate::error::{Error, Result};
 use crate::frame::Frame;
 use crate::stack::StackResult;
@@ -61,6 +62,10 @@ pub struct LtpmParams {
     pub window: Option<Rect>,
     /// Treat the lines as one micropipette rather than two fingers.
     pub pipette: bool,
+    /// Which map the inclined-line fit reads: the sub-plane depth map by
+    /// default (z RMS 0.29 against HEIGHT's 0.49 µm on the simulated hands,
+    /// docs/accuracy.md), HEIGHT as paper B §3.1.4 does.
+    pub z_source: ZSource,
     /// Refine the tip along the finger's axis past the lines' top end
     /// ([`refine_tip`]); off gives paper B's tip exactly.
     pub refine_tip: bool,
@@ -79,6 +84,7 @@ impl Default for LtpmParams {
             window: None,
             pipette: false,
             refine_tip: true,
+            z_source: ZSource::Depth,
         }
     }
 }
@@ -216,6 +222,16 @@ pub struct FingerDetection {
     pub fit_rms_um: f64,
 }
 
+/// How one group of lines fared (paper B §5.1 counts these).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GroupStat {
+    pub name: String,
+    /// Lines in the group after dropping continuations.
+    pub lines: usize,
+    /// The table row it matched, if any.
+    pub matched: Option<PatternMatch>,
+}
+
 /// Everything LTPM found in one sweep.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LtpmReport {
@@ -223,6 +239,8 @@ pub struct LtpmReport {
     pub fingers: Vec<FingerDetection>,
     /// Every typed line that passed the filters, for overlays.
     pub lines: Vec<FingerLine>,
+    /// Each group of lines (left, right; or the pipette), matched or not.
+    pub groups: Vec<GroupStat>,
 }
 
 /// Intensity of the 8-bit image at a real position (bilinear, clamped).
@@ -313,12 +331,11 @@ pub fn detect_lines(aif: &Frame, params: &LtpmParams) -> Result<Vec<FingerLine>>
 fn fit_inner_line(
     line: &FingerLine,
     tip_px: [f64; 2],
-    height_map: &[u8],
-    width: u32,
-    height: u32,
+    result: &StackResult,
     geom: &Geometry,
-    fit_px: usize,
+    params: &LtpmParams,
 ) -> Option<(f64, f64, f64)> {
+    let (width, height, fit_px) = (result.width, result.height, params.fit_px);
     let (dx, dy) = (line.bottom[0] - line.top[0], line.bottom[1] - line.top[1]);
     let len = dx.hypot(dy);
     if len < 2.0 {
@@ -336,9 +353,12 @@ fn fit_inner_line(
         if xi < 0 || yi < 0 || xi >= width as i64 || yi >= height as i64 {
             continue;
         }
-        let hval = height_map[yi as usize * width as usize + xi as usize] as f64;
+        let k = yi as usize * width as usize + xi as usize;
         xs.push((s - s_tip) * geom.um_per_px);
-        zs.push(geom.height_to_um(hval));
+        zs.push(match params.z_source {
+            ZSource::Height => geom.height_to_um(result.height_map[k] as f64),
+            ZSource::Depth => result.depth_um[k] as f64,
+        });
     }
     let fit = vision::fit_linear(&xs, &zs)?;
     Some((fit.intercept, fit.slope, fit.rms_residual))
@@ -379,7 +399,7 @@ fn axis_direction(lines: &[FingerLine]) -> [f64; 2] {
 /// glass is narrower than the edge detector resolves (or than an erosion
 /// keeps), so `start` lies short of the tip. The glass darkens the pixels it
 /// covers, less and less as it covers less of a pixel: the pixels darker
-/// than the background by at least a quarter of the darkening 4 px inside
+/// than the background by at least an eighth of the darkening 4 px inside
 /// the finger (and by more than the background's noise) are grown from
 /// `start` (8-connected, within `reach_px`), and the tip is the grown pixel
 /// farthest along −`u` (`u`: the unit axis from the tip toward the base),
@@ -416,7 +436,7 @@ pub fn refine_tip(
     let reference = (-6..=6)
         .map(|j| b - at(4.0, j as f64 * 0.5))
         .fold(f64::NEG_INFINITY, f64::max);
-    let threshold = (0.25 * reference).max(4.0 * sigma + 2.0);
+    let threshold = (0.12 * reference).max(4.0 * sigma + 2.0);
     if reference < 2.0 * threshold {
         return start;
     }
@@ -478,6 +498,7 @@ pub fn refine_tip(
 fn finger_from_lines(
     name: &str,
     mut lines: Vec<FingerLine>,
+    stats: &mut Vec<GroupStat>,
     result: &StackResult,
     geom: &Geometry,
     params: &LtpmParams,
@@ -486,7 +507,13 @@ fn finger_from_lines(
     lines.sort_by(|a, b| a.mid_x().total_cmp(&b.mid_x()));
     let types: Vec<u8> = lines.iter().map(|l| l.line_type).collect();
     let lengths: Vec<f64> = lines.iter().map(FingerLine::length).collect();
-    let m = match_pattern(&types, &lengths)?;
+    let m = match_pattern(&types, &lengths);
+    stats.push(GroupStat {
+        name: name.to_string(),
+        lines: lines.len(),
+        matched: m,
+    });
+    let m = m?;
     let matched = &lines[m.start..m.start + m.count];
     let top_y = matched
         .iter()
@@ -507,17 +534,7 @@ fn finger_from_lines(
     // The inner line with the smaller regression error gives z (§3.1.4).
     let fit = inner
         .iter()
-        .filter_map(|&i| {
-            fit_inner_line(
-                &lines[i],
-                tip_px,
-                &result.height_map,
-                result.width,
-                result.height,
-                geom,
-                params.fit_px,
-            )
-        })
+        .filter_map(|&i| fit_inner_line(&lines[i], tip_px, result, geom, params))
         .min_by(|a, b| a.2.total_cmp(&b.2))?;
     let (z, slope, rms) = fit;
     let xy = geom.px_to_um(tip_px);
@@ -551,15 +568,18 @@ pub fn analyse(result: &StackResult, geom: &Geometry, params: &LtpmParams) -> Re
     if lines.is_empty() {
         return Err(not_found("LTPM: no finger lines in the AIF image"));
     }
+    let mut groups = Vec::new();
     let fingers: Vec<FingerDetection> = if params.pipette {
-        finger_from_lines("pipette", lines.clone(), result, geom, params)
+        finger_from_lines("pipette", lines.clone(), &mut groups, result, geom, params)
             .into_iter()
             .collect()
     } else {
         let (left, right) = group_lines(&lines);
         [("left", left), ("right", right)]
             .into_iter()
-            .filter_map(|(name, group)| finger_from_lines(name, group, result, geom, params))
+            .filter_map(|(name, group)| {
+                finger_from_lines(name, group, &mut groups, result, geom, params)
+            })
             .collect()
     };
     if fingers.is_empty() {
@@ -568,7 +588,11 @@ pub fn analyse(result: &StackResult, geom: &Geometry, params: &LtpmParams) -> Re
             lines.len()
         )));
     }
-    Ok(LtpmReport { fingers, lines })
+    Ok(LtpmReport {
+        fingers,
+        lines,
+        groups,
+    })
 }
 
 /// The finger tips of one sweep (paper B's layout: two fingers, tips up),

@@ -79,6 +79,29 @@ pub enum Method {
     Ltpm,
 }
 
+/// Which per-pixel z map a method reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZSource {
+    /// HEIGHT, `z = H·SWING/256` (paper B Eq. 1): whole planes, as the paper.
+    Height,
+    /// The stacker's sub-plane depth map (3-point Gaussian around k*).
+    #[default]
+    Depth,
+}
+
+/// How the glass enters the image (DESIGN.md, "Scene geometry").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    /// Paper A: needles from the right, tips at the left end of each
+    /// silhouette; `upper` and `lower` by z.
+    #[default]
+    Horizontal,
+    /// Paper B: fingers from the bottom, tips up; `left` and `right` by x.
+    Vertical,
+}
+
 /// A located tip (finger, needle or pipette), in `truth.json`'s fields.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Tip {
@@ -105,6 +128,9 @@ pub struct SphereFound {
     pub radius_um: f64,
     pub center_px: [f64; 2],
     pub radius_px: f64,
+    /// Contour-Depth Averaging over HEIGHT exactly as paper B Eq. (4), µm.
+    #[serde(default)]
+    pub z_height_um: f64,
     /// The same contour average over the sub-plane depth map, µm.
     pub z_depth_um: f64,
     /// Fraction of the contour's pixels with edge support, in [0, 1].

@@ -9,7 +9,8 @@
 //! 3. Labelling: the two largest components that enter from the image's
 //!    right border are the needles.
 //! 4. The tip (X, Y) is the left end of each silhouette (paper A's layout:
-//!    tips at the left, condition (2)).
+//!    tips at the left, condition (2)), refined along the needle's axis past
+//!    what the erosion cut off ([`super::ltpm::refine_tip`]).
 //! 5. Z by the partial-image IQM of [`super::zfocus`] around the tip.
 //!
 //! The needle named `upper` is the one with the larger z, `lower` the other
@@ -19,12 +20,14 @@
 //! silhouette of the needle that did not move (the background image's
 //! component that overlaps the current silhouette best) and keeps the other.
 //!
-//! This is paper A's layout. On paper B's (fingers from the bottom, tips
-//! up) no silhouette enters from the right and the method reports
-//! [`crate::Error::NotFound`]; use LTPM there.
+//! [`Layout::Vertical`] runs the same steps on paper B's layout (fingers
+//! from the bottom, tips up: the top end of each silhouette, named `left`
+//! and `right`), so the methods can be compared on one scene. With the
+//! wrong layout no silhouette enters from the expected border and the
+//! method reports [`crate::Error::NotFound`].
 
 use super::zfocus::focus_curve;
-use super::{not_found, Geometry, Method, Tip};
+use super::{not_found, Geometry, Layout, Method, Tip};
 use crate::error::{Error, Result};
 use crate::focus::FocusParams;
 use crate::frame::Frame;
@@ -43,7 +46,9 @@ pub struct SilhouetteParams {
     pub window_half_px: u32,
     /// IQM of the partial images (paper A: a 5×5 area).
     pub focus: FocusParams,
-    /// How far past the silhouette's left end the tip may be found along
+    /// How the glass enters the image (paper A: horizontal).
+    pub layout: Layout,
+    /// How far past the silhouette's tip end the tip may be found along
     /// the needle's axis, pixels (0: the left end itself, as paper A).
     pub refine_tip_px: f64,
 }
@@ -57,6 +62,7 @@ impl Default for SilhouetteParams {
             window_half_px: 8,
             focus: FocusParams::PAPER,
             refine_tip_px: 40.0,
+            layout: Layout::Horizontal,
         }
     }
 }
@@ -73,70 +79,147 @@ pub fn silhouettes(aif: &Frame, params: &SilhouetteParams) -> GrayImage {
     )
 }
 
-/// The left end of a silhouette, subpixel: the mean row of its pixels in the
-/// leftmost column.
-fn left_end(comp: &Components, r: &Region) -> [f64; 2] {
-    let x = r.bbox[0];
-    let (mut sum, mut n) = (0.0, 0.0);
-    for y in r.bbox[1]..=r.bbox[3] {
-        if comp.label_at(x, y) == r.label {
-            sum += y as f64;
-            n += 1.0;
-        }
-    }
-    [
-        x as f64,
-        if n > 0.0 {
-            sum / n
-        } else {
-            r.leftmost[1] as f64
-        },
-    ]
+/// One branch of a silhouette: where it starts (its tip end) and the
+/// centres of its first cross-sections.
+#[derive(Debug, Clone)]
+struct Branch {
+    /// Mean position of its first cross-section (the tip end), px.
+    start: [f64; 2],
+    /// Centres of its cross-sections, tip first, px.
+    centres: Vec<[f64; 2]>,
 }
 
-/// Unit vector from the tip toward the base: the principal axis of the
-/// silhouette's pixels within 40 columns of its left end, pointing right.
-fn axis_of(comp: &Components, r: &Region) -> [f64; 2] {
-    let x1 = (r.bbox[0] + 40).min(r.bbox[2]);
-    let mut pts = Vec::new();
-    for y in r.bbox[1]..=r.bbox[3] {
-        for x in r.bbox[0]..=x1 {
-            if comp.label_at(x, y) == r.label {
-                pts.push([x as f64, y as f64]);
+/// The branches of a silhouette, swept from its tip side (columns from the
+/// left in the horizontal layout, rows from the top in the vertical): a run
+/// of the silhouette's pixels that touches no run of the previous
+/// cross-section starts a branch, and runs that touch continue the first
+/// branch they touch. One needle is one branch; two needles whose
+/// silhouettes touch near the image border (paper A assumes the glass does
+/// not cross, but they may come close at their bases) are two branches of
+/// one silhouette, each with its own tip end. Returns the branches, longest
+/// first.
+fn branches(comp: &Components, r: &Region, layout: Layout) -> Vec<Branch> {
+    let horizontal = layout == Layout::Horizontal;
+    let (t0, t1, a0, a1) = if horizontal {
+        (r.bbox[0], r.bbox[2], r.bbox[1], r.bbox[3])
+    } else {
+        (r.bbox[1], r.bbox[3], r.bbox[0], r.bbox[2])
+    };
+    let inside = |t: u32, a: u32| {
+        let (x, y) = if horizontal { (t, a) } else { (a, t) };
+        comp.label_at(x, y) == r.label
+    };
+    let point = |t: f64, a: f64| if horizontal { [t, a] } else { [a, t] };
+    let mut out: Vec<Branch> = Vec::new();
+    // Runs of the previous cross-section: (from, to, branch).
+    let mut prev: Vec<(u32, u32, usize)> = Vec::new();
+    for t in t0..=t1 {
+        let mut runs = Vec::new();
+        let mut a = a0;
+        while a <= a1 {
+            if inside(t, a) {
+                let from = a;
+                while a <= a1 && inside(t, a) {
+                    a += 1;
+                }
+                runs.push((from, a - 1));
+            } else {
+                a += 1;
             }
         }
+        let mut next = Vec::with_capacity(runs.len());
+        for (from, to) in runs {
+            let touching = prev
+                .iter()
+                .find(|&&(pf, pt, _)| from <= pt + 1 && pf <= to + 1)
+                .map(|&(_, _, b)| b);
+            let b = touching.unwrap_or_else(|| {
+                out.push(Branch {
+                    start: point(t as f64, (from + to) as f64 / 2.0),
+                    centres: Vec::new(),
+                });
+                out.len() - 1
+            });
+            next.push((from, to, b));
+        }
+        // One centre per branch and cross-section: the middle of its runs
+        // (a needle's two dark borders may not have closed into one run).
+        let mut seen = Vec::new();
+        for &(_, _, b) in &next {
+            if seen.contains(&b) {
+                continue;
+            }
+            seen.push(b);
+            let (lo, hi) = next
+                .iter()
+                .filter(|r| r.2 == b)
+                .fold((u32::MAX, 0), |(lo, hi), r| (lo.min(r.0), hi.max(r.1)));
+            if out[b].centres.len() < 40 {
+                out[b].centres.push(point(t as f64, (lo + hi) as f64 / 2.0));
+            }
+        }
+        prev = next;
     }
-    match vision::fit_line(&pts) {
-        Some(f) if f.direction[0] < 0.0 => [-f.direction[0], -f.direction[1]],
-        Some(f) => f.direction,
-        None => [1.0, 0.0],
+    out.sort_by_key(|b| std::cmp::Reverse(b.centres.len()));
+    out
+}
+
+/// Unit vector from the tip toward the base: the line through a branch's
+/// first cross-section centres, pointing right (horizontal layout) or down
+/// (vertical).
+fn axis_of(branch: &Branch, layout: Layout) -> [f64; 2] {
+    let d = vision::fit_line(&branch.centres).map(|f| f.direction);
+    match (layout, d) {
+        (Layout::Horizontal, Some(d)) if d[0] < 0.0 => [-d[0], -d[1]],
+        (Layout::Vertical, Some(d)) if d[1] < 0.0 => [-d[0], -d[1]],
+        (_, Some(d)) => d,
+        (Layout::Horizontal, None) => [1.0, 0.0],
+        (Layout::Vertical, None) => [0.0, 1.0],
     }
 }
 
+/// The needle branches of the silhouettes that enter from the expected
+/// border, longest first; branches shorter than 20 cross-sections (noise,
+/// a ragged edge) are not needles.
+fn needle_branches(comp: &Components, params: &SilhouetteParams) -> Vec<Branch> {
+    let mut all: Vec<Branch> = needle_regions(comp, params)
+        .iter()
+        .flat_map(|r| branches(comp, r, params.layout))
+        .filter(|b| b.centres.len() >= 20)
+        .collect();
+    all.sort_by_key(|b| std::cmp::Reverse(b.centres.len()));
+    all
+}
+
+/// The silhouettes that enter from the image's right border (horizontal
+/// layout) or bottom border (vertical), largest first.
 fn needle_regions(comp: &Components, params: &SilhouetteParams) -> Vec<Region> {
+    let enters = |r: &Region| match params.layout {
+        Layout::Horizontal => r.bbox[2] + 1 >= comp.width,
+        Layout::Vertical => r.bbox[3] + 1 >= comp.height,
+    };
     let mut regions: Vec<Region> = comp
         .regions
         .iter()
-        .filter(|r| r.area >= params.min_area_px && r.bbox[2] + 1 >= comp.width)
+        .filter(|r| r.area >= params.min_area_px && enters(r))
         .cloned()
         .collect();
     regions.sort_by_key(|r| std::cmp::Reverse(r.area));
     regions
 }
 
-/// The silhouette's left end, refined along the needle's axis past what
-/// the erosion cut off (the tip is thinner than the structuring element).
-fn needle_tip(aif: &Frame, comp: &Components, r: &Region, params: &SilhouetteParams) -> [f64; 2] {
-    let start = left_end(comp, r);
+/// A branch's tip end, refined along the needle's axis past what the
+/// erosion cut off (the tip is thinner than the structuring element).
+fn needle_tip(aif: &Frame, branch: &Branch, params: &SilhouetteParams) -> [f64; 2] {
     if params.refine_tip_px > 0.0 {
         super::ltpm::refine_tip(
             &vision::to_gray8(aif),
-            start,
-            axis_of(comp, r),
+            branch.start,
+            axis_of(branch, params.layout),
             params.refine_tip_px,
         )
     } else {
-        start
+        branch.start
     }
 }
 
@@ -187,28 +270,33 @@ pub fn locate_needles(
 ) -> Result<Vec<Tip>> {
     check(aif, frames, geom)?;
     let comp = vision::label_components(&silhouettes(aif, params), Connectivity::Eight);
-    let regions = needle_regions(&comp, params);
-    if regions.len() < 2 {
+    let found = needle_branches(&comp, params);
+    if found.len() < 2 {
         return Err(not_found(format!(
-            "silhouette method: {} needle silhouette(s) entering from the right, two needed",
-            regions.len()
+            "silhouette method: {} needle(s) entering from the {} border, two needed",
+            found.len(),
+            match params.layout {
+                Layout::Horizontal => "right",
+                Layout::Vertical => "bottom",
+            }
         )));
     }
-    let mut tips = regions[..2]
+    let mut tips = found[..2]
         .iter()
-        .map(|r| {
-            tip_of(
-                "needle",
-                needle_tip(aif, &comp, r, params),
-                frames,
-                geom,
-                params,
-            )
-        })
+        .map(|b| tip_of("needle", needle_tip(aif, b, params), frames, geom, params))
         .collect::<Result<Vec<Tip>>>()?;
-    tips.sort_by(|a, b| b.tip_um[2].total_cmp(&a.tip_um[2]));
-    tips[0].name = "upper".into();
-    tips[1].name = "lower".into();
+    match params.layout {
+        Layout::Horizontal => {
+            tips.sort_by(|a, b| b.tip_um[2].total_cmp(&a.tip_um[2]));
+            tips[0].name = "upper".into();
+            tips[1].name = "lower".into();
+        }
+        Layout::Vertical => {
+            tips.sort_by(|a, b| a.tip_um[0].total_cmp(&b.tip_um[0]));
+            tips[0].name = "left".into();
+            tips[1].name = "right".into();
+        }
+    }
     Ok(tips)
 }
 
@@ -274,15 +362,9 @@ pub fn locate_moving_needle(
         }
     }
     let comp = vision::label_components(&moving, Connectivity::Eight);
-    let r = needle_regions(&comp, params)
+    let b = needle_branches(&comp, params)
         .into_iter()
         .next()
         .ok_or_else(|| not_found("background subtraction: no moving needle left"))?;
-    tip_of(
-        "moving",
-        needle_tip(aif, &comp, &r, params),
-        frames,
-        geom,
-        params,
-    )
+    tip_of("moving", needle_tip(aif, &b, params), frames, geom, params)
 }

@@ -3,15 +3,17 @@
 //! perpendicular to the optical axis, found by the Hough gradient method
 //! ([`crate::vision::hough_circles`]); Contour-Depth Averaging (Eq. 4) puts
 //! the centre's z at the mean z of the HEIGHT image along that contour,
-//! `Z = (1/n_C) Σ_C H(x, y)·SWING/256`. The same average over the stacker's
-//! sub-plane depth map is reported beside it (`z_depth_um`).
+//! `Z = (1/n_C) Σ_C H(x, y)·SWING/256` (`z_height_um`). The same average
+//! over the stacker's sub-plane depth map (`z_depth_um`) is the centre's z
+//! by default ([`SphereParams::z_source`]): HEIGHT holds whole planes, and a
+//! small sphere's contour spans too few of them to average the rounding out.
 //!
 //! The contour is sampled on a circle `contour_inset_px` inside the detected
 //! radius: the detected edge is the outer border of the sphere's dark rim,
 //! and the pixels just inside it belong to the sphere, while those on the
 //! border mix in background without texture (whose HEIGHT is noise).
 
-use super::{not_found, Geometry, SphereFound};
+use super::{not_found, Geometry, SphereFound, ZSource};
 use crate::error::{Error, Result};
 use crate::stack::StackResult;
 use crate::vision::{self, Rect};
@@ -29,6 +31,10 @@ pub struct SphereParams {
     pub max_spheres: usize,
     /// Only look inside this rectangle (a tracking window).
     pub window: Option<Rect>,
+    /// Which map gives the centre's z: the depth map (default: sub-plane,
+    /// measured 2–7× closer to the truth, docs/accuracy.md) or HEIGHT as
+    /// Eq. (4) reads it. Both are reported.
+    pub z_source: ZSource,
 }
 
 impl Default for SphereParams {
@@ -40,6 +46,7 @@ impl Default for SphereParams {
             contour_inset_px: 1.5,
             max_spheres: 16,
             window: None,
+            z_source: ZSource::Depth,
         }
     }
 }
@@ -127,10 +134,18 @@ pub fn locate_spheres(
         };
         let xy = geom.px_to_um(center_px);
         found.push(SphereFound {
-            center_um: [xy[0], xy[1], z_h],
+            center_um: [
+                xy[0],
+                xy[1],
+                match params.z_source {
+                    ZSource::Height => z_h,
+                    ZSource::Depth => z_d,
+                },
+            ],
             radius_um: c.radius * geom.um_per_px,
             center_px,
             radius_px: c.radius,
+            z_height_um: z_h,
             z_depth_um: z_d,
             confidence: c.support.clamp(0.0, 1.0),
         });

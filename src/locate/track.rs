@@ -42,12 +42,12 @@ pub struct TrackStep {
     pub window: Option<Rect>,
     /// Time of the search (LTPM in the window), ms.
     pub search_ms: f64,
-    /// Lines of each finger found (left, right), 0 where none matched.
+    /// Lines matched for each finger found (4: Table 1, 3: Table 2).
     pub lines_per_finger: Vec<usize>,
-    /// Fingers whose group held exactly three lines.
-    pub three_line_fingers: usize,
-    /// Of those, the ones whose pattern matched a row of Table 2.
-    pub three_line_table2: usize,
+    /// Each group of lines: how many, and what it matched.
+    pub groups: Vec<ltpm::GroupStat>,
+    /// The typed lines found (for overlays).
+    pub lines: Vec<ltpm::FingerLine>,
     /// The reason when not found.
     pub error: Option<String>,
 }
@@ -103,16 +103,12 @@ impl Tracker {
                 LtpmReport {
                     fingers: Vec::new(),
                     lines: Vec::new(),
+                    groups: Vec::new(),
                 },
                 Some(e.to_string()),
             ),
         };
         let found = report.fingers.len() == 2;
-        let three: Vec<_> = report
-            .fingers
-            .iter()
-            .filter(|f| f.lines.len() == 3)
-            .collect();
         let tips: Vec<Tip> = report.fingers.iter().map(|f| f.tip.clone()).collect();
         if found {
             if let Some(last) = &self.last {
@@ -127,8 +123,8 @@ impl Tracker {
         TrackStep {
             found,
             lines_per_finger: report.fingers.iter().map(|f| f.matched.count).collect(),
-            three_line_fingers: three.len(),
-            three_line_table2: three.iter().filter(|f| f.matched.count == 3).count(),
+            groups: report.groups,
+            lines: report.lines,
             tips,
             window,
             search_ms,
