@@ -566,6 +566,36 @@ fn sobel_and_canny_on_a_step() {
     assert_eq!(sobel_gradients(&GrayImage::new(1, 1)).gx, vec![0.0]);
 }
 
+/// Our Canny against imageproc's (which rounds the blur to u8 and follows 6
+/// of the 8 neighbours in hysteresis): the same edges to within a pixel.
+#[test]
+fn canny_agrees_with_imageproc() {
+    let mut img = filled(160, 120, 90);
+    draw_disc(&mut img, [60.0, 55.0], 30.0, 200);
+    draw_rect(&mut img, 100, 20, 150, 100, 30);
+    add_noise(&mut img, 4.0, 12);
+    let ours = canny(&img, 30.0, 80.0).unwrap();
+    let theirs = imageproc::edges::canny(&img, 30.0, 80.0);
+    let near = |e: &GrayImage, x: u32, y: u32| {
+        (x.saturating_sub(1)..=(x + 1).min(159))
+            .any(|a| (y.saturating_sub(1)..=(y + 1).min(119)).any(|b| e.get_pixel(a, b)[0] != 0))
+    };
+    let frac = |a: &GrayImage, b: &GrayImage| {
+        let on: Vec<(u32, u32)> = a
+            .enumerate_pixels()
+            .filter(|p| p.2[0] != 0)
+            .map(|p| (p.0, p.1))
+            .collect();
+        assert!(on.len() > 300, "{} edge pixels", on.len());
+        on.iter().filter(|&&(x, y)| near(b, x, y)).count() as f64 / on.len() as f64
+    };
+    let (a, b) = (frac(&ours, &theirs), frac(&theirs, &ours));
+    assert!(
+        a > 0.97 && b > 0.97,
+        "ours near theirs {a}, theirs near ours {b}"
+    );
+}
+
 // ---------------------------------------------------------------------------
 // Line fits and segments.
 

@@ -7,7 +7,8 @@
 //!
 //! imageproc has no circle detector, so it is written here.
 
-use super::{canny, invalid, sobel_gradients, GrayImage};
+use super::edges::canny_with_gradients;
+use super::{invalid, GrayImage};
 use crate::error::Result;
 
 /// Which contour of concentric circles a centre reports.
@@ -139,12 +140,10 @@ impl Circle {
 pub fn hough_circles(image: &GrayImage, params: &HoughParams) -> Result<Vec<Circle>> {
     params.validate()?;
     let (w, h) = image.dimensions();
-    let edges = canny(image, params.canny_low, params.canny_high)?;
+    let (edges, g) = canny_with_gradients(image, params.canny_low, params.canny_high)?;
     if w < 3 || h < 3 || params.max_circles == 0 {
         return Ok(Vec::new());
     }
-    let blurred = imageproc::filter::gaussian_blur_f32(image, 1.0);
-    let g = sobel_gradients(&blurred);
     let (wi, hi) = (w as i64, h as i64);
     let r_max = params.max_radius_px.min((w as f64).hypot(h as f64));
     let r_min = params.min_radius_px.min(r_max);
@@ -331,28 +330,43 @@ impl Ctx<'_> {
         out
     }
 
+    /// Arcs of about 2 px around a circle of radius r.
+    fn bins(r: f64) -> usize {
+        ((std::f64::consts::TAU * r / 2.0).round() as usize).clamp(8, 1440)
+    }
+
+    /// Edge pixels of `near` (sorted) within 1 px of radius r.
+    fn band(near: &[Near], r: f64) -> &[Near] {
+        let lo = near.partition_point(|n| n.d < r - 1.0);
+        let hi = near.partition_point(|n| n.d <= r + 1.0);
+        &near[lo..hi.max(lo)]
+    }
+
     /// Angular support of the circle (c, r) from `near` (sorted): fraction of
     /// the circumference's ~2 px arcs holding an edge pixel within 1 px of
     /// it, and the fraction of those arcs inside the image.
     fn support(&self, near: &[Near], c: [f64; 2], r: f64) -> (f64, f64) {
-        let bins = ((std::f64::consts::TAU * r / 2.0).round() as usize).clamp(8, 1440);
+        let bins = Self::bins(r);
         let mut hit = vec![false; bins];
-        let lo = near.partition_point(|n| n.d < r - 1.0);
-        for n in near[lo..].iter().take_while(|n| n.d <= r + 1.0) {
+        for n in Self::band(near, r) {
             let b =
                 ((n.angle + std::f64::consts::PI) / std::f64::consts::TAU * bins as f64) as usize;
             hit[b.min(bins - 1)] = true;
+        }
+        let covered = hit.iter().filter(|&&h| h).count() as f64 / bins as f64;
+        let (wf, hf) = (self.w as f64 - 0.5, self.h as f64 - 0.5);
+        if c[0] - r >= -0.5 && c[1] - r >= -0.5 && c[0] + r <= wf && c[1] + r <= hf {
+            return (covered, 1.0);
         }
         let mut visible = 0usize;
         for b in 0..bins {
             let a = (b as f64 + 0.5) / bins as f64 * std::f64::consts::TAU - std::f64::consts::PI;
             let (px, py) = (c[0] + r * a.cos(), c[1] + r * a.sin());
-            if px >= -0.5 && py >= -0.5 && px <= self.w as f64 - 0.5 && py <= self.h as f64 - 0.5 {
+            if px >= -0.5 && py >= -0.5 && px <= wf && py <= hf {
                 visible += 1;
             }
         }
-        let covered = hit.iter().filter(|&&h| h).count();
-        (covered as f64 / bins as f64, visible as f64 / bins as f64)
+        (covered, visible as f64 / bins as f64)
     }
 
     /// The radius for a centre candidate, then a least-squares refinement
@@ -362,11 +376,17 @@ impl Ctx<'_> {
         if near.len() < 3 {
             return None;
         }
-        // Support at each radius on a 0.5 px grid.
+        // Support at each radius on a 0.5 px grid. A radius whose band
+        // holds fewer pixels than an accepted circle's support needs is not
+        // measured (each pixel fills one arc at most).
+        let need = p.min_support * p.min_visible_fraction;
         let steps = ((self.r_max - self.r_min) / 0.5).floor() as usize;
         let prof: Vec<(f64, f64, f64)> = (0..=steps)
             .map(|k| {
                 let r = (self.r_min + 0.5 * k as f64).max(1.0);
+                if (Self::band(&near, r).len() as f64) < need * Self::bins(r) as f64 {
+                    return (r, 0.0, 1.0);
+                }
                 let (s, v) = self.support(&near, c0, r);
                 (r, s, v)
             })

@@ -113,9 +113,12 @@ pub fn match_template_ncc(
     let iw = image.width() as usize;
     let src = image.as_raw();
 
-    // The region as I − 128 in f32 (exact), for the cross term.
-    let mut img = vec![0f32; rw * rh];
-    for (y, row) in img.chunks_exact_mut(rw).enumerate() {
+    // The region as I − 128 in f32 (exact), for the cross term; rows padded
+    // with MAX_BLOCK zeros so that every block of placements is a full one.
+    let stride = rw + MAX_BLOCK;
+    let mut img = vec![0f32; stride * rh];
+    for (y, row) in img.chunks_exact_mut(stride).enumerate() {
+        let row = &mut row[..rw];
         let s = &src[(r.y as usize + y) * iw + r.x as usize..][..rw];
         row.iter_mut()
             .zip(s)
@@ -137,7 +140,7 @@ pub fn match_template_ncc(
     let simd = simd_level();
     let mut scores = vec![0f32; mw * mh];
     scores.par_chunks_mut(mw).enumerate().for_each(|(y, out)| {
-        cross_row(simd, &img[y * rw..], rw, &tmpl, tw, th, out);
+        cross_row(simd, &img[y * stride..], stride, &tmpl, tw, th, out);
         let w1 = rw + 1;
         for (x, o) in out.iter_mut().enumerate() {
             let box_sum = |s: &[u64]| {
@@ -282,8 +285,13 @@ unsafe fn cross_row_avx512(
     cross_row_generic::<Fused, 128>(img, stride, tmpl, tw, th, out)
 }
 
+/// The widest block of placements of any [`cross_row`] variant.
+const MAX_BLOCK: usize = 128;
+
 /// The cross term, `B` placements at a time held in registers while the
-/// template is walked once.
+/// template is walked once. The rows of `img` must extend `B` samples past
+/// the last placement's template (zero padding): the last block is computed
+/// whole and only its valid placements are kept.
 #[inline(always)]
 fn cross_row_generic<M: Madd, const B: usize>(
     img: &[f32],
@@ -295,7 +303,7 @@ fn cross_row_generic<M: Madd, const B: usize>(
 ) {
     let mw = out.len();
     let mut xb = 0;
-    while xb + B <= mw {
+    while xb < mw {
         let mut acc = [0f32; B];
         for j in 0..th {
             let row = &img[j * stride + xb..];
@@ -307,19 +315,9 @@ fn cross_row_generic<M: Madd, const B: usize>(
                 }
             }
         }
-        out[xb..xb + B].copy_from_slice(&acc);
+        let n = B.min(mw - xb);
+        out[xb..xb + n].copy_from_slice(&acc[..n]);
         xb += B;
-    }
-    for (x, o) in out.iter_mut().enumerate().skip(xb) {
-        let mut acc = 0f32;
-        for j in 0..th {
-            let row = &img[j * stride + x..][..tw];
-            let trow = &tmpl[j * tw..(j + 1) * tw];
-            for (&v, &t) in row.iter().zip(trow) {
-                acc = M::madd(t, v, acc);
-            }
-        }
-        *o = acc;
     }
 }
 
