@@ -115,9 +115,10 @@ pub fn match_template_ncc(
 
     // The region as I − 128 in f32 (exact), for the cross term; rows padded
     // with MAX_BLOCK zeros so that every block of placements is a full one.
+    // And ROWS − 1 zero rows below, for the last group of placement rows.
     let stride = rw + MAX_BLOCK;
-    let mut img = vec![0f32; stride * rh];
-    for (y, row) in img.chunks_exact_mut(stride).enumerate() {
+    let mut img = vec![0f32; stride * (rh + ROWS - 1)];
+    for (y, row) in img.chunks_exact_mut(stride).take(rh).enumerate() {
         let row = &mut row[..rw];
         let s = &src[(r.y as usize + y) * iw + r.x as usize..][..rw];
         row.iter_mut()
@@ -135,28 +136,53 @@ pub fn match_template_ncc(
         .iter()
         .map(|&v| ((tn * v as u64) as i64 - t_sum as i64) as f32)
         .collect();
+    // ROWS − 1 zero rows above and below: every group of ROWS placement
+    // rows then walks the same image rows with no case at the ends.
+    let tmpl = [
+        vec![0f32; (ROWS - 1) * tw],
+        tmpl,
+        vec![0f32; (ROWS - 1) * tw],
+    ]
+    .concat();
     let vt = n * t_sq as f64 - (t_sum as f64) * (t_sum as f64);
 
     let simd = simd_level();
     let mut scores = vec![0f32; mw * mh];
-    scores.par_chunks_mut(mw).enumerate().for_each(|(y, out)| {
-        cross_row(simd, &img[y * stride..], stride, &tmpl, tw, th, out);
-        let w1 = rw + 1;
-        for (x, o) in out.iter_mut().enumerate() {
-            let box_sum = |s: &[u64]| {
-                (s[(y + th) * w1 + x + tw] + s[y * w1 + x])
-                    - (s[y * w1 + x + tw] + s[(y + th) * w1 + x])
-            };
-            let (a, b) = (box_sum(&s1) as f64, box_sum(&s2) as f64);
-            // Exact in f64 while n ≤ 370 000 (n²·255² < 2⁵³).
-            let vi = n * b - a * a;
-            *o = if vi <= 0.0 || vt <= 0.0 {
-                0.0
-            } else {
-                ((*o as f64) / (vi * vt).sqrt()).clamp(-1.0, 1.0) as f32
-            };
-        }
-    });
+    scores
+        .par_chunks_mut(ROWS * mw)
+        .enumerate()
+        .for_each(|(g, group)| {
+            cross_rows(
+                simd,
+                &img[g * ROWS * stride..],
+                stride,
+                &tmpl,
+                tw,
+                th,
+                mw,
+                group,
+            );
+            for (q, out) in group.chunks_exact_mut(mw).enumerate() {
+                let y = g * ROWS + q;
+                let w1 = rw + 1;
+                // Box sums over the template's footprint from the integral
+                // rows above and below it, as slices so the loop has no
+                // bounds checks.
+                let (a, b) = (
+                    box_sums(&s1, w1, y, th, tw, mw),
+                    box_sums(&s2, w1, y, th, tw, mw),
+                );
+                for ((o, a), b) in out.iter_mut().zip(a).zip(b) {
+                    // Exact in f64 while n ≤ 370 000 (n²·255² < 2⁵³).
+                    let vi = n * b - a * a;
+                    *o = if vi <= 0.0 || vt <= 0.0 {
+                        0.0
+                    } else {
+                        ((*o as f64) / (vi * vt).sqrt()).clamp(-1.0, 1.0) as f32
+                    };
+                }
+            }
+        });
     Ok(NccMap {
         x0: r.x,
         y0: r.y,
@@ -166,6 +192,25 @@ pub fn match_template_ncc(
         template_width: tw as u32,
         template_height: th as u32,
     })
+}
+
+/// The sums over the template's footprint of placement row `y`, from the
+/// integral rows above and below it (`w1` wide), as slices so that the loop
+/// has no bounds checks.
+fn box_sums(
+    s: &[u64],
+    w1: usize,
+    y: usize,
+    th: usize,
+    tw: usize,
+    mw: usize,
+) -> impl Iterator<Item = f64> + '_ {
+    let (top, bot) = (&s[y * w1..][..w1], &s[(y + th) * w1..][..w1]);
+    top[..mw]
+        .iter()
+        .zip(&top[tw..tw + mw])
+        .zip(bot[..mw].iter().zip(&bot[tw..tw + mw]))
+        .map(|((&tl, &tr), (&bl, &br))| ((br - bl) - (tr - tl)) as f64)
 }
 
 /// Integral images of I and I² over `r` of a row-major image of width `iw`.
@@ -237,86 +282,106 @@ impl Madd for Fused {
     }
 }
 
-/// `out[x] = Σ_j Σ_i img[j·stride + x + i] · tmpl[j·tw + i]` for one row of
-/// placements.
-fn cross_row(
+/// Placement rows computed together: each image row loaded feeds ROWS
+/// template rows.
+const ROWS: usize = 2;
+
+/// The cross term `out[q·mw + x] = Σ_j Σ_i img[(q + j)·stride + x + i] ·
+/// T[j][i]` for the (up to) ROWS placement rows of `out`; `tmpl` is the
+/// template with ROWS − 1 zero rows above and below.
+#[allow(clippy::too_many_arguments)]
+fn cross_rows(
     simd: Simd,
     img: &[f32],
     stride: usize,
     tmpl: &[f32],
     tw: usize,
     th: usize,
+    mw: usize,
     out: &mut [f32],
 ) {
     match simd {
-        Simd::Baseline => cross_row_generic::<Plain, 32>(img, stride, tmpl, tw, th, out),
+        Simd::Baseline => cross_rows_generic::<Plain, 16>(img, stride, tmpl, tw, th, mw, out),
         #[cfg(target_arch = "x86_64")]
         // SAFETY: only chosen when the CPU reports AVX2 and FMA.
-        Simd::Avx2Fma => unsafe { cross_row_avx2(img, stride, tmpl, tw, th, out) },
+        Simd::Avx2Fma => unsafe { cross_rows_avx2(img, stride, tmpl, tw, th, mw, out) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: only chosen when the CPU reports AVX-512 F.
-        Simd::Avx512 => unsafe { cross_row_avx512(img, stride, tmpl, tw, th, out) },
+        Simd::Avx512 => unsafe { cross_rows_avx512(img, stride, tmpl, tw, th, mw, out) },
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn cross_row_avx2(
+#[allow(clippy::too_many_arguments)]
+unsafe fn cross_rows_avx2(
     img: &[f32],
     stride: usize,
     tmpl: &[f32],
     tw: usize,
     th: usize,
+    mw: usize,
     out: &mut [f32],
 ) {
-    cross_row_generic::<Fused, 64>(img, stride, tmpl, tw, th, out)
+    cross_rows_generic::<Fused, 32>(img, stride, tmpl, tw, th, mw, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn cross_row_avx512(
+#[allow(clippy::too_many_arguments)]
+unsafe fn cross_rows_avx512(
     img: &[f32],
     stride: usize,
     tmpl: &[f32],
     tw: usize,
     th: usize,
+    mw: usize,
     out: &mut [f32],
 ) {
-    cross_row_generic::<Fused, 128>(img, stride, tmpl, tw, th, out)
+    cross_rows_generic::<Fused, 64>(img, stride, tmpl, tw, th, mw, out)
 }
 
-/// The widest block of placements of any [`cross_row`] variant.
-const MAX_BLOCK: usize = 128;
+/// The widest block of placements of any [`cross_rows`] variant.
+const MAX_BLOCK: usize = 64;
 
-/// The cross term, `B` placements at a time held in registers while the
-/// template is walked once. The rows of `img` must extend `B` samples past
-/// the last placement's template (zero padding): the last block is computed
-/// whole and only its valid placements are kept.
+/// The cross term, `B` placements of ROWS rows at a time held in registers
+/// while the template is walked once. The rows of `img` must extend `B`
+/// samples past the last placement's template and ROWS − 1 rows below
+/// (zero padding): the last block is computed whole and only its valid
+/// placements are kept.
 #[inline(always)]
-fn cross_row_generic<M: Madd, const B: usize>(
+fn cross_rows_generic<M: Madd, const B: usize>(
     img: &[f32],
     stride: usize,
     tmpl: &[f32],
     tw: usize,
     th: usize,
+    mw: usize,
     out: &mut [f32],
 ) {
-    let mw = out.len();
+    let rows = out.len() / mw;
     let mut xb = 0;
     while xb < mw {
-        let mut acc = [0f32; B];
-        for j in 0..th {
-            let row = &img[j * stride + xb..];
-            let trow = &tmpl[j * tw..(j + 1) * tw];
-            for (i, &t) in trow.iter().enumerate() {
+        let mut acc = [[0f32; B]; ROWS];
+        for r in 0..th + ROWS - 1 {
+            let row = &img[r * stride + xb..];
+            // Placement row q meets template row r − q here (padded index
+            // r + ROWS − 1 − q).
+            let t: [&[f32]; ROWS] = std::array::from_fn(|q| &tmpl[(r + ROWS - 1 - q) * tw..][..tw]);
+            for i in 0..tw {
                 let s = &row[i..i + B];
-                for k in 0..B {
-                    acc[k] = M::madd(t, s[k], acc[k]);
+                for q in 0..ROWS {
+                    let tv = t[q][i];
+                    for k in 0..B {
+                        acc[q][k] = M::madd(tv, s[k], acc[q][k]);
+                    }
                 }
             }
         }
         let n = B.min(mw - xb);
-        out[xb..xb + n].copy_from_slice(&acc[..n]);
+        for (q, a) in acc.iter().enumerate().take(rows) {
+            out[q * mw + xb..][..n].copy_from_slice(&a[..n]);
+        }
         xb += B;
     }
 }
