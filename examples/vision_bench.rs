@@ -77,6 +77,16 @@ fn main() {
         }),
     );
 
+    // imageproc's own (non-zero-mean) normalised cross-correlation, once:
+    // the reason `match_template_ncc` is hand-written.
+    let s = Instant::now();
+    let _ = imageproc::template_matching::match_template(
+        &img,
+        &tpl,
+        imageproc::template_matching::MatchTemplateMethod::CrossCorrelationNormalized,
+    );
+    out.insert("imageproc_match_template_ms".into(), (s.elapsed().as_secs_f64() * 1e3).into());
+
     // Hough circles.
     if let Some(c) = load(dir, "circles.png") {
         let hp = HoughParams {

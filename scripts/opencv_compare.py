@@ -187,6 +187,8 @@ def main():
     print()
     print(f"| operation | OpenCV {cv['version']} ({cv['threads']} threads), ms | allfocus ({ours['threads']} threads), ms | ours / OpenCV | agreement |")
     print("|---|---|---|---|---|")
+    print(f"| (imageproc `match_template`, normalised CC, once) | | {ours['imageproc_match_template_ms']:.0f} | "
+          f"{ours['imageproc_match_template_ms'] / cv['ncc_ms']:.0f}× | |")
     for name, c, o, ag in rows:
         print(f"| {name} | {c:.2f} | {o:.2f} | {o / c:.2f}× | {ag} |")
     ok = agree["ncc_same_best"] and agree["components_same_areas"]
