@@ -377,6 +377,22 @@ fn components_of_known_shapes() {
     assert!(label_components(&GrayImage::new(1, 1), Connectivity::Four)
         .regions
         .is_empty());
+    // Every pixel its own component (imageproc's labelling panics here).
+    let one = label_components(&filled(1, 1, 7), Connectivity::Eight);
+    assert_eq!((one.regions.len(), one.labels.clone()), (1, vec![1]));
+    let checker = GrayImage::from_fn(9, 7, |x, y| {
+        image::Luma([if (x + y) % 2 == 0 { 255 } else { 0 }])
+    });
+    assert_eq!(
+        label_components(&checker, Connectivity::Four).regions.len(),
+        32
+    );
+    assert_eq!(
+        label_components(&checker, Connectivity::Eight)
+            .regions
+            .len(),
+        1
+    );
 }
 
 // ---------------------------------------------------------------------------
@@ -1007,5 +1023,68 @@ fn microhand_finger_lines_and_sphere() {
             s.radius_um / t.um_per_px
         );
         assert!(c.inside(t.width, t.height) && c.support > 0.9);
+    }
+}
+
+// ---------------------------------------------------------------------------
+// No input panics: small and degenerate images, odd parameters.
+
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn image_strategy() -> impl Strategy<Value = GrayImage> {
+        (0u32..14, 0u32..14).prop_flat_map(|(w, h)| {
+            proptest::collection::vec(
+                prop_oneof![Just(0u8), Just(255u8), any::<u8>()],
+                (w * h) as usize,
+            )
+            .prop_map(move |v| GrayImage::from_raw(w, h, v).unwrap())
+        })
+    }
+
+    fn odd_f64() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            Just(f64::NAN),
+            Just(-1.0),
+            Just(0.0),
+            Just(1e300),
+            0.0f64..100.0
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+        #[test]
+        fn nothing_panics(img in image_strategy(), tpl in image_strategy(), level in any::<u8>(),
+                          r in 0u8..4, a in odd_f64(), b in odd_f64(), wx in 0u32..20, wy in 0u32..20) {
+            let (w, h) = img.dimensions();
+            let _ = otsu_level(&img);
+            prop_assert_eq!(binarize(&img, level, Polarity::Dark).dimensions(), (w, h));
+            prop_assert_eq!(erode(&img, r).dimensions(), (w, h));
+            prop_assert_eq!(dilate(&img, r).dimensions(), (w, h));
+            let c = label_components(&img, Connectivity::Four);
+            prop_assert_eq!(c.labels.len(), (w * h) as usize);
+            prop_assert_eq!(subtract_background(&img, &tpl, level).is_ok(), img.dimensions() == tpl.dimensions());
+            if let Ok(m) = match_template_ncc(&img, &tpl, Some(Rect::new(wx, wy, 9, 9))) {
+                prop_assert!(m.scores.iter().all(|s| (-1.0..=1.0).contains(s)));
+                prop_assert!(best_match(&m).is_some());
+            }
+            let _ = match_template_ncc(&img, &tpl, None);
+            let g = sobel_gradients(&img);
+            prop_assert_eq!(g.gx.len(), (w * h) as usize);
+            let _ = canny(&img, a as f32, b as f32);
+            let sp = SegmentParams { split_tolerance_px: a, min_length_px: b, ..SegmentParams::default() };
+            let _ = detect_segments(&img, &sp);
+            let _ = detect_segments(&img, &SegmentParams { min_length_px: 0.0, ..SegmentParams::default() });
+            let hp = HoughParams { min_radius_px: a.min(b), max_radius_px: a.max(b), min_dist_px: a, ..HoughParams::default() };
+            let _ = hough_circles(&img, &hp);
+            let _ = hough_circles(&img, &HoughParams { min_radius_px: 1.0, max_radius_px: 8.0, canny_low: 1.0, canny_high: 2.0, accumulator_threshold: 0.0, min_support: 0.0, min_visible_fraction: 0.0, ..HoughParams::default() });
+            let pts: Vec<[f64; 2]> = img.enumerate_pixels().filter(|p| p.2[0] > 128).map(|p| [p.0 as f64, p.1 as f64]).collect();
+            let _ = fit_line(&pts);
+            let xs: Vec<f64> = pts.iter().map(|p| p[0]).collect();
+            let ys: Vec<f64> = pts.iter().map(|p| p[1]).collect();
+            let _ = fit_linear(&xs, &ys);
+        }
     }
 }

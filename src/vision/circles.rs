@@ -216,7 +216,7 @@ pub fn hough_circles(image: &GrayImage, params: &HoughParams) -> Result<Vec<Circ
         }
     }
     cands.sort_by(|a, b| b.0.cmp(&a.0).then((a.2, a.1).cmp(&(b.2, b.1))));
-    cands.truncate(20 * params.max_circles + 64);
+    cands.truncate(params.max_circles.saturating_mul(20).saturating_add(64));
 
     // 3. Radius and refinement per candidate.
     let ctx = Ctx {

@@ -1,6 +1,11 @@
 //! Connected-component labelling with region statistics (area, bounding
-//! box, centroid, extreme points). The labels are imageproc's; the
-//! statistics, which it lacks, are one pass over the labels here.
+//! box, centroid, extreme points).
+//!
+//! Hand-written rather than imageproc's `connected_components`: that one
+//! panics when every pixel is a component of its own (a 1×1 foreground
+//! image, a checkerboard with 4-connectivity: its union-find forest is one
+//! element short), and has no statistics. This is the classic two-pass
+//! union-find labelling on raw rows.
 
 use super::GrayImage;
 
@@ -96,15 +101,7 @@ pub fn label_components(binary: &GrayImage, connectivity: Connectivity) -> Compo
             regions: Vec::new(),
         };
     }
-    // imageproc joins only equal neighbours: make every foreground pixel 1.
-    let mut fg = binary.clone();
-    fg.iter_mut().for_each(|p| *p = (*p != 0) as u8);
-    let conn = match connectivity {
-        Connectivity::Four => imageproc::region_labelling::Connectivity::Four,
-        Connectivity::Eight => imageproc::region_labelling::Connectivity::Eight,
-    };
-    let labels =
-        imageproc::region_labelling::connected_components(&fg, conn, image::Luma([0u8])).into_raw();
+    let labels = two_pass(binary.as_raw(), w as usize, h as usize, connectivity);
     let regions = region_stats(&labels, w, h);
     Components {
         labels,
@@ -112,6 +109,81 @@ pub fn label_components(binary: &GrayImage, connectivity: Connectivity) -> Compo
         height: h,
         regions,
     }
+}
+
+/// The root of `l`, halving the path on the way.
+fn find(parent: &mut [u32], mut l: u32) -> u32 {
+    while parent[l as usize] != l {
+        let p = parent[l as usize];
+        parent[l as usize] = parent[p as usize];
+        l = p;
+    }
+    l
+}
+
+/// Joins the sets of `a` and `b`; the smaller root (the earlier in raster
+/// order) becomes the root.
+fn union(parent: &mut [u32], a: u32, b: u32) -> u32 {
+    let (ra, rb) = (find(parent, a), find(parent, b));
+    let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+    parent[hi as usize] = lo;
+    lo
+}
+
+/// Labels of the non-zero pixels: provisional labels and their
+/// equivalences in one raster pass, then each set numbered by its first
+/// pixel in raster order.
+fn two_pass(px: &[u8], w: usize, h: usize, connectivity: Connectivity) -> Vec<u32> {
+    let mut lab = vec![0u32; w * h];
+    let mut parent: Vec<u32> = vec![0];
+    let eight = connectivity == Connectivity::Eight;
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if px[i] == 0 {
+                continue;
+            }
+            let mut l = 0u32;
+            let mut see = |n: usize, l: &mut u32, parent: &mut Vec<u32>| {
+                let m = lab[n];
+                if m != 0 {
+                    *l = if *l == 0 { m } else { union(parent, *l, m) };
+                }
+            };
+            if x > 0 {
+                see(i - 1, &mut l, &mut parent);
+            }
+            if y > 0 {
+                see(i - w, &mut l, &mut parent);
+                if eight && x > 0 {
+                    see(i - w - 1, &mut l, &mut parent);
+                }
+                if eight && x + 1 < w {
+                    see(i - w + 1, &mut l, &mut parent);
+                }
+            }
+            if l == 0 {
+                l = parent.len() as u32;
+                parent.push(l);
+            }
+            lab[i] = l;
+        }
+    }
+    // Roots are the smallest provisional label of their set, so numbering
+    // roots in increasing order numbers components by first pixel.
+    let mut final_label = vec![0u32; parent.len()];
+    let mut next = 0;
+    for l in 1..parent.len() as u32 {
+        let r = find(&mut parent, l);
+        if r == l {
+            next += 1;
+            final_label[l as usize] = next;
+        } else {
+            final_label[l as usize] = final_label[r as usize];
+        }
+    }
+    lab.iter_mut().for_each(|l| *l = final_label[*l as usize]);
+    lab
 }
 
 /// Statistics of labels 1..=max in a row-major label image.

@@ -414,20 +414,51 @@ fn max_deviation(pts: &[[f64; 2]]) -> f64 {
 /// the straightest pair first, while their union stays within `tol` of its
 /// least-squares line. Returns inclusive index ranges.
 fn merge_adjacent(pts: &[[f64; 2]], breaks: Vec<usize>, tol: f64) -> Vec<(usize, usize)> {
+    use std::cmp::Reverse;
+    use std::collections::BinaryHeap;
     let mut ranges: Vec<(usize, usize)> = breaks.windows(2).map(|w| (w[0], w[1])).collect();
-    loop {
-        let best = (0..ranges.len().saturating_sub(1))
-            .map(|i| (i, max_deviation(&pts[ranges[i].0..=ranges[i + 1].1])))
-            .filter(|&(_, d)| d <= tol)
-            .min_by(|a, b| a.1.total_cmp(&b.1));
-        match best {
-            Some((i, _)) => {
-                ranges[i].1 = ranges[i + 1].1;
-                ranges.remove(i + 1);
+    let n = ranges.len();
+    // A doubly linked list of pieces and a heap of the joint deviation of
+    // each neighbouring pair (non-negative, so its bits order like it);
+    // entries made stale by a merge are recognised by the generations.
+    let mut next: Vec<usize> = (1..=n).collect();
+    let mut prev: Vec<usize> = (0..n).map(|i| i.wrapping_sub(1)).collect();
+    let mut alive = vec![true; n];
+    let mut gen = vec![0u32; n];
+    let mut heap = BinaryHeap::new();
+    let push =
+        |heap: &mut BinaryHeap<_>, ranges: &[(usize, usize)], gen: &[u32], l: usize, r: usize| {
+            let d = max_deviation(&pts[ranges[l].0..=ranges[r].1]);
+            if d <= tol {
+                heap.push(Reverse((d.to_bits(), l, r, gen[l], gen[r])));
             }
-            None => return ranges,
+        };
+    for l in 0..n.saturating_sub(1) {
+        push(&mut heap, &ranges, &gen, l, l + 1);
+    }
+    while let Some(Reverse((_, l, r, gl, gr))) = heap.pop() {
+        if !(alive[l] && alive[r] && next[l] == r && gen[l] == gl && gen[r] == gr) {
+            continue;
+        }
+        ranges[l].1 = ranges[r].1;
+        alive[r] = false;
+        next[l] = next[r];
+        if next[l] < n {
+            prev[next[l]] = l;
+        }
+        gen[l] += 1;
+        if prev[l] < n {
+            push(&mut heap, &ranges, &gen, prev[l], l);
+        }
+        if next[l] < n {
+            push(&mut heap, &ranges, &gen, l, next[l]);
         }
     }
+    ranges
+        .into_iter()
+        .zip(alive)
+        .filter_map(|(r, a)| a.then_some(r))
+        .collect()
 }
 
 /// Moves each breakpoint between two adjacent pieces to where the pixels
@@ -515,8 +546,10 @@ fn segment_of(pts: &[[f64; 2]]) -> Option<Segment> {
 
 /// Joins pairs of segments that are nearly parallel, whose nearest
 /// endpoints are within `max_gap_px`, and whose pixels together stay within
-/// the split tolerance of one line; sweeps until a sweep joins nothing
-/// (each sweep is quadratic in the segments, with cheap rejections first).
+/// the split tolerance of one line, until no pair joins. Pieces of fewer
+/// than 4 pixels have no direction to speak of and are left alone;
+/// neighbours are looked up in a grid of endpoints, so the cost stays near
+/// linear in the pieces even on a noisy edge image.
 fn join_across_gaps(fits: &mut Vec<(Vec<[f64; 2]>, Segment)>, params: &SegmentParams) {
     let cos_max = params.max_join_angle_deg.to_radians().cos();
     let dist = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
@@ -535,13 +568,38 @@ fn join_across_gaps(fits: &mut Vec<(Vec<[f64; 2]>, Segment)>, params: &SegmentPa
         .fold(f64::INFINITY, f64::min);
         gap <= params.max_gap_px
     };
+    let cell = params.max_gap_px.max(1.0);
+    let key = |p: [f64; 2]| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
+    let mut grid: std::collections::HashMap<(i64, i64), Vec<usize>> = Default::default();
+    let n = fits.len();
+    let mut alive: Vec<bool> = fits.iter().map(|f| f.0.len() >= 4).collect();
+    for (i, f) in fits.iter().enumerate().filter(|(i, _)| alive[*i]) {
+        for p in [f.1.p0, f.1.p1] {
+            grid.entry(key(p)).or_default().push(i);
+        }
+    }
     loop {
         let mut joined = false;
-        let mut i = 0;
-        while i < fits.len() {
-            let mut j = i + 1;
-            while j < fits.len() {
-                if joinable(&fits[i].1, &fits[j].1) {
+        for i in 0..n {
+            while alive[i] {
+                let (a0, a1) = (key(fits[i].1.p0), key(fits[i].1.p1));
+                let mut cands: Vec<usize> = [a0, a1]
+                    .iter()
+                    .flat_map(|&(cx, cy)| {
+                        (-1..=1).flat_map(move |dx| (-1..=1).map(move |dy| (cx + dx, cy + dy)))
+                    })
+                    .filter_map(|k| grid.get(&k))
+                    .flatten()
+                    .copied()
+                    .filter(|&j| j != i && alive[j])
+                    .collect();
+                cands.sort_unstable();
+                cands.dedup();
+                let mut merged = None;
+                for j in cands {
+                    if !joinable(&fits[i].1, &fits[j].1) {
+                        continue;
+                    }
                     let mut pts = fits[i].0.clone();
                     pts.extend_from_slice(&fits[j].0);
                     let longest = fits[i].1.length.max(fits[j].1.length);
@@ -552,19 +610,24 @@ fn join_across_gaps(fits: &mut Vec<(Vec<[f64; 2]>, Segment)>, params: &SegmentPa
                         .flatten()
                         .filter(|s| s.length + 1e-9 >= longest);
                     if let Some(s) = s {
-                        fits[i] = (pts, s);
-                        fits.swap_remove(j);
-                        joined = true;
-                        j = i + 1;
-                        continue;
+                        merged = Some((j, pts, s));
+                        break;
                     }
                 }
-                j += 1;
+                let Some((j, pts, s)) = merged else { break };
+                alive[j] = false;
+                for p in [s.p0, s.p1] {
+                    grid.entry(key(p)).or_default().push(i);
+                }
+                fits[i] = (pts, s);
+                fits[j].0.clear();
+                joined = true;
             }
-            i += 1;
         }
         if !joined {
-            return;
+            break;
         }
     }
+    // Drop the pieces absorbed by a join (emptied above).
+    fits.retain(|f| !f.0.is_empty());
 }
