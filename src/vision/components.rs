@@ -144,7 +144,7 @@ fn two_pass(px: &[u8], w: usize, h: usize, connectivity: Connectivity) -> Vec<u3
                 continue;
             }
             let mut l = 0u32;
-            let mut see = |n: usize, l: &mut u32, parent: &mut Vec<u32>| {
+            let see = |n: usize, l: &mut u32, parent: &mut Vec<u32>| {
                 let m = lab[n];
                 if m != 0 {
                     *l = if *l == 0 { m } else { union(parent, *l, m) };
