@@ -85,7 +85,10 @@ fn main() {
         &tpl,
         imageproc::template_matching::MatchTemplateMethod::CrossCorrelationNormalized,
     );
-    out.insert("imageproc_match_template_ms".into(), (s.elapsed().as_secs_f64() * 1e3).into());
+    out.insert(
+        "imageproc_match_template_ms".into(),
+        (s.elapsed().as_secs_f64() * 1e3).into(),
+    );
 
     // Hough circles.
     if let Some(c) = load(dir, "circles.png") {
