@@ -460,6 +460,21 @@ fn ncc_matches_the_naive_definition() {
     assert_eq!(fast.score_at(49, 20), None);
 }
 
+/// Every compiled kernel (the variable caps the one picked at run time;
+/// another test running meanwhile merely gets another correct kernel).
+#[test]
+fn ncc_every_simd_level_matches_the_definition() {
+    let img = random_image(333, 41, 77);
+    let tpl = random_image(19, 11, 78);
+    let slow = match_template_ncc_naive(&img, &tpl, None).unwrap();
+    for level in ["baseline", "avx2", "avx512"] {
+        std::env::set_var("ALLFOCUS_SIMD", level);
+        let fast = match_template_ncc(&img, &tpl, None);
+        std::env::remove_var("ALLFOCUS_SIMD");
+        assert_maps_close(&fast.unwrap(), &slow, 1e-4);
+    }
+}
+
 #[test]
 fn ncc_finds_a_shifted_template() {
     let img = random_image(200, 150, 42);

@@ -9,12 +9,15 @@
 //! centres at integer positions, the convention of
 //! [`crate::locate::Geometry::px_to_um`].
 //!
-//! imageproc does the work where it fits (Otsu's level, morphology, Sobel,
-//! Canny, the labels of connected components); what it lacks or does too
-//! slowly is written here, each with a line saying why: NCC (imageproc's
-//! `match_template` is a direct per-placement sum, about 45× slower than
-//! OpenCV on 1024² with a 32² template), region statistics, chain tracing
-//! and split-and-merge, line fits and the Hough gradient circle search.
+//! imageproc does the work where it fits (Otsu's level, morphology); what it
+//! lacks, gets wrong or does too slowly is written here, each with a line
+//! saying why: NCC (imageproc's `match_template` is a direct per-placement
+//! sum, about 45× slower than OpenCV on 1024² with a 32² template), Canny
+//! and Sobel (its Canny took 110 ms on 1024² and follows 6 of 8 neighbours),
+//! connected components (its labelling panics when every pixel is a
+//! component), region statistics, chain tracing and split-and-merge, line
+//! fits and the Hough gradient circle search. docs/performance.md compares
+//! NCC, circles and components with OpenCV.
 //!
 //! Every function returns an empty result, `None` or a typed
 //! [`crate::Error`] for empty or 1×1 images, mismatched sizes, a template
