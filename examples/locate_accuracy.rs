@@ -86,7 +86,7 @@ fn tips_by(
     };
     match method {
         "ltpm" => ltpm::locate_fingers(result, &geom, &LtpmParams::default()),
-        "ltpm-depth" => ltpm::locate_fingers(result, &geom, &depth_ltpm()),
+        "ltpm-height" => ltpm::locate_fingers(result, &geom, &height_ltpm()),
         "silhouette" => silhouette::locate_needles(&result.aif, &frames, &geom, &sp),
         _ => {
             // The template is taken once from the silhouette's tip (paper A
@@ -103,10 +103,11 @@ fn tips_by(
     }
 }
 
-/// LTPM fitting the inclined line to the sub-plane depth map, not HEIGHT.
-fn depth_ltpm() -> LtpmParams {
+/// LTPM fitting the inclined line to HEIGHT as paper B does, not the
+/// sub-plane depth map (the default).
+fn height_ltpm() -> LtpmParams {
     LtpmParams {
-        z_source: ZSource::Depth,
+        z_source: ZSource::Height,
         ..LtpmParams::default()
     }
 }
@@ -125,7 +126,7 @@ fn main() -> allfocus::Result<()> {
         .nth(1)
         .and_then(|s| s.parse().ok())
         .unwrap_or(10);
-    let methods = ["ltpm", "ltpm-depth", "silhouette", "template"];
+    let methods = ["ltpm", "ltpm-height", "silhouette", "template"];
 
     println!("### Tips, {seeds} seeded scenes per layout\n");
     println!(
@@ -240,8 +241,8 @@ fn main() -> allfocus::Result<()> {
     for (name, params) in [
         ("left", LtpmParams::default()),
         ("right", LtpmParams::default()),
-        ("left (depth map)", depth_ltpm()),
-        ("right (depth map)", depth_ltpm()),
+        ("left (HEIGHT)", height_ltpm()),
+        ("right (HEIGHT)", height_ltpm()),
     ] {
         let (mut moved, mut measured) = (vec![], vec![]);
         for i in 0..=15 {

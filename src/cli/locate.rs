@@ -286,9 +286,6 @@ pub fn run(args: LocateArgs) -> Result<()> {
         }
     }
     let sweep = load_sweep(&args)?;
-    if args.um_per_px.is_none() && sweep.scene.is_none() {
-        eprintln!("warning: no --um-per-px given: positions in µm assume 1 µm per pixel");
-    }
     let layout = args.layout.unwrap_or(match (args.method, sweep.scene) {
         (Some(MethodArg::Silhouette | MethodArg::Template), _) => LayoutArg::Horizontal,
         (Some(MethodArg::Ltpm), _) => LayoutArg::Vertical,
@@ -409,6 +406,9 @@ pub fn run(args: LocateArgs) -> Result<()> {
     overlay::draw_tips(&mut img, &tips);
     overlay::draw_spheres(&mut img, &report.spheres);
 
+    if args.um_per_px.is_none() && sweep.scene.is_none() {
+        eprintln!("warning: no --um-per-px given: positions in µm assume 1 µm per pixel");
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let json = serde_json::to_vec_pretty(&report).context("cannot encode locate.json")?;

@@ -297,13 +297,16 @@ pub fn line_type(
 
 /// The typed, roughly vertical lines of an AIF image (steps 1 and 3).
 pub fn detect_lines(aif: &Frame, params: &LtpmParams) -> Result<Vec<FingerLine>> {
-    let gray = vision::to_gray8(aif);
+    detect_lines_gray(&vision::to_gray8(aif), params)
+}
+
+fn detect_lines_gray(gray: &vision::GrayImage, params: &LtpmParams) -> Result<Vec<FingerLine>> {
     let (w, h) = (gray.width(), gray.height());
     let win = params.window.unwrap_or(Rect::new(0, 0, w, h)).clip(w, h);
     if win.is_empty() || win.width < 3 || win.height < 3 {
         return Err(not_found("LTPM: the search window is empty"));
     }
-    let crop = image::imageops::crop_imm(&gray, win.x, win.y, win.width, win.height).to_image();
+    let crop = image::imageops::crop_imm(gray, win.x, win.y, win.width, win.height).to_image();
     let edges = vision::canny(&crop, params.canny_low, params.canny_high)?;
     let seg_params = vision::SegmentParams {
         min_length_px: params.min_line_px,
@@ -319,7 +322,7 @@ pub fn detect_lines(aif: &Frame, params: &LtpmParams) -> Result<Vec<FingerLine>>
         if tilt > max_tilt {
             continue;
         }
-        if let Some(t) = line_type(&gray, a, b, params.type_offset_px, params.min_contrast) {
+        if let Some(t) = line_type(gray, a, b, params.type_offset_px, params.min_contrast) {
             lines.push(FingerLine::new(a, b, t));
         }
     }
@@ -399,9 +402,9 @@ fn axis_direction(lines: &[FingerLine]) -> [f64; 2] {
 /// glass is narrower than the edge detector resolves (or than an erosion
 /// keeps), so `start` lies short of the tip. The glass darkens the pixels it
 /// covers, less and less as it covers less of a pixel: the pixels darker
-/// than the background by at least an eighth of the darkening 4 px inside
+/// than the background by at least a quarter of the darkening 4 px inside
 /// the finger (and by more than the background's noise) are grown from
-/// `start` (8-connected, within `reach_px`), and the tip is the grown pixel
+/// `start` (across gaps of one pixel, within `reach_px`), and the tip is the grown pixel
 /// farthest along −`u` (`u`: the unit axis from the tip toward the base),
 /// moved by the fraction of a pixel that the darkening of the next pixel out
 /// interpolates to. The background is the median of samples 0–8 px beyond
@@ -436,7 +439,7 @@ pub fn refine_tip(
     let reference = (-6..=6)
         .map(|j| b - at(4.0, j as f64 * 0.5))
         .fold(f64::NEG_INFINITY, f64::max);
-    let threshold = (0.12 * reference).max(4.0 * sigma + 2.0);
+    let threshold = (0.25 * reference).max(4.0 * sigma + 2.0);
     if reference < 2.0 * threshold {
         return start;
     }
@@ -464,16 +467,9 @@ pub fn refine_tip(
         if proj < best.1 {
             best = ((x, y), proj);
         }
-        for (dx, dy) in [
-            (-1, -1),
-            (0, -1),
-            (1, -1),
-            (-1, 0),
-            (1, 0),
-            (-1, 1),
-            (0, 1),
-            (1, 1),
-        ] {
+        // Up to two pixels away: where a needle's two dark borders meet at
+        // its tip, the pixel between them can be lighter than the threshold.
+        for (dx, dy) in (-2..=2i64).flat_map(|j| (-2..=2i64).map(move |i| (i, j))) {
             let (nx, ny) = (x + dx, y + dy);
             let d2 = (nx as f64 - start[0]).powi(2) + (ny as f64 - start[1]).powi(2);
             if d2 <= r2 && dark(nx, ny) >= threshold && seen.insert((nx, ny)) {
@@ -496,6 +492,7 @@ pub fn refine_tip(
 
 /// One finger from its group of lines (steps 3–5), named `name`.
 fn finger_from_lines(
+    gray: &vision::GrayImage,
     name: &str,
     mut lines: Vec<FingerLine>,
     stats: &mut Vec<GroupStat>,
@@ -526,8 +523,7 @@ fn finger_from_lines(
         inner.iter().map(|&i| lines[i].x_at(top_y)).sum::<f64>() / inner.len() as f64
     };
     let tip_px = if params.refine_tip {
-        let gray = vision::to_gray8(&result.aif);
-        refine_tip(&gray, [tip_x, top_y], axis_direction(matched), 16.0)
+        refine_tip(gray, [tip_x, top_y], axis_direction(matched), 16.0)
     } else {
         [tip_x, top_y]
     };
@@ -564,21 +560,30 @@ pub fn analyse(result: &StackResult, geom: &Geometry, params: &LtpmParams) -> Re
             "LTPM: fit_px and min_line_px must be at least 2".into(),
         ));
     }
-    let lines = detect_lines(&result.aif, params)?;
+    let gray = vision::to_gray8(&result.aif);
+    let lines = detect_lines_gray(&gray, params)?;
     if lines.is_empty() {
         return Err(not_found("LTPM: no finger lines in the AIF image"));
     }
     let mut groups = Vec::new();
     let fingers: Vec<FingerDetection> = if params.pipette {
-        finger_from_lines("pipette", lines.clone(), &mut groups, result, geom, params)
-            .into_iter()
-            .collect()
+        finger_from_lines(
+            &gray,
+            "pipette",
+            lines.clone(),
+            &mut groups,
+            result,
+            geom,
+            params,
+        )
+        .into_iter()
+        .collect()
     } else {
         let (left, right) = group_lines(&lines);
         [("left", left), ("right", right)]
             .into_iter()
             .filter_map(|(name, group)| {
-                finger_from_lines(name, group, &mut groups, result, geom, params)
+                finger_from_lines(&gray, name, group, &mut groups, result, geom, params)
             })
             .collect()
     };
