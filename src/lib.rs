@@ -22,6 +22,7 @@
 //! ```
 
 pub mod acquire;
+pub mod control;
 pub mod error;
 pub mod eval;
 pub mod ffi;

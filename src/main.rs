@@ -38,6 +38,8 @@ enum Command {
     Demo(cli::demo_cmd::DemoArgs),
     /// Feed a simulated 1000 fps camera through the real-time front end.
     Live(cli::live::LiveArgs),
+    /// Run automated pick-and-place trials on the simulated rig (paper B §4.3, Table 3).
+    Pick(cli::pick::PickArgs),
     /// Render a simulated focal stack with its ground truth.
     Simulate(cli::simulate::SimulateArgs),
     /// Score a stack result against a simulated stack's ground truth.
@@ -67,6 +69,7 @@ fn main() -> ExitCode {
         Command::Info(args) => cli::info::run(args),
         Command::Demo(args) => cli::demo_cmd::run(args),
         Command::Live(args) => cli::live::run_live(&args),
+        Command::Pick(args) => cli::pick::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Eval(args) => cli::eval::run(args),
     };

@@ -1,0 +1,212 @@
+//! Sensors: from a sweep to an [`Observation`].
+//!
+//! [`AifSensor`] is the real one (paper B §3): the sweep is stacked on the
+//! CPU into AIF and HEIGHT (Eq. 1), the finger tips come from Line-Type
+//! Pattern Matching (§3.1) and the spheres from the circle search with
+//! Contour-Depth Averaging (§3.2, Eq. 4). [`TruthSensor`] is a test double:
+//! it reads a simulated sweep's ground truth and degrades it like the AIF.
+
+use std::time::Instant;
+
+use super::{Observation, Sensor, SphereObs, SweepData};
+use crate::error::{Error, Result};
+use crate::frame::Frame;
+use crate::locate::ltpm::{locate_fingers, LtpmParams};
+use crate::locate::spheres::{locate_spheres, SphereParams};
+use crate::sim::rng::Rng;
+use crate::stack::{Backend, StackConfig, StackResult, Stacker};
+
+fn observation(sweep: &SweepData) -> Observation {
+    let g = &sweep.geometry;
+    Observation {
+        time_s: sweep.time_s,
+        left: None,
+        right: None,
+        spheres: Vec::new(),
+        sweep_z_um: [0.0, (g.planes as f64 - 1.0) * g.plane_um()],
+        fov_um: [
+            sweep.width as f64 * g.um_per_px,
+            sweep.height as f64 * g.um_per_px,
+        ],
+        plane_um: g.plane_um(),
+    }
+}
+
+/// Stacks each sweep and locates tips and spheres in it (paper B §3).
+pub struct AifSensor {
+    pub ltpm: LtpmParams,
+    pub spheres: SphereParams,
+    pub backend: Backend,
+    stacker: Option<(StackConfig, Stacker)>,
+    last: Option<StackResult>,
+    /// Seconds the last sweep took to stack, and to locate.
+    pub last_stack_s: f64,
+    pub last_locate_s: f64,
+}
+
+impl Default for AifSensor {
+    fn default() -> Self {
+        AifSensor::new(LtpmParams::default(), SphereParams::default())
+    }
+}
+
+impl AifSensor {
+    pub fn new(ltpm: LtpmParams, spheres: SphereParams) -> Self {
+        AifSensor {
+            ltpm,
+            spheres,
+            backend: Backend::Cpu,
+            stacker: None,
+            last: None,
+            last_stack_s: 0.0,
+            last_locate_s: 0.0,
+        }
+    }
+
+    /// The last sweep's stack result.
+    pub fn last_result(&self) -> Option<&StackResult> {
+        self.last.as_ref()
+    }
+}
+
+impl Sensor for AifSensor {
+    fn measure(&mut self, sweep: &SweepData) -> Result<Observation> {
+        let first = sweep.frames.first().ok_or(Error::EmptyStack)?;
+        let config = StackConfig::new(
+            sweep.width,
+            sweep.height,
+            first.format(),
+            sweep.geometry.planes,
+        )
+        .with_swing(sweep.geometry.swing_um as f32);
+        let t = Instant::now();
+        if self.stacker.as_ref().is_none_or(|(c, _)| *c != config) {
+            self.stacker = Some((config.clone(), Stacker::new(config, self.backend)?));
+        }
+        let (_, stacker) = self.stacker.as_mut().ok_or(Error::EmptyStack)?;
+        for (f, &k) in sweep.frames.iter().zip(&sweep.plane_index) {
+            stacker.push(f, k)?;
+        }
+        let result = stacker.finish()?;
+        self.last_stack_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let mut obs = observation(sweep);
+        let g = &sweep.geometry;
+        match locate_fingers(&result, g, &self.ltpm) {
+            Ok(tips) => {
+                for tip in tips {
+                    match tip.name.as_str() {
+                        "left" => obs.left = Some(tip.tip_um),
+                        "right" => obs.right = Some(tip.tip_um),
+                        _ => {}
+                    }
+                }
+            }
+            Err(Error::NotFound(_)) => {}
+            Err(e) => return Err(e),
+        }
+        match locate_spheres(&result, g, &self.spheres) {
+            Ok(found) => {
+                obs.spheres = found
+                    .iter()
+                    .map(|s| SphereObs {
+                        center_um: s.center_um,
+                        diameter_um: 2.0 * s.radius_um,
+                    })
+                    .collect()
+            }
+            Err(Error::NotFound(_)) => {}
+            Err(e) => return Err(e),
+        }
+        self.last_locate_s = t.elapsed().as_secs_f64();
+        self.last = Some(result);
+        Ok(obs)
+    }
+
+    fn last_aif(&self) -> Option<&Frame> {
+        self.last.as_ref().map(|r| &r.aif)
+    }
+}
+
+/// How [`TruthSensor`] degrades the truth.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TruthSensorParams {
+    /// RMS error in x and y, µm.
+    pub xy_noise_um: f64,
+    /// RMS error in z added after quantising to the planes, µm.
+    pub z_noise_um: f64,
+    /// Round z to the nearest plane (the AIF's z resolution d).
+    pub quantise: bool,
+    /// RMS error of the diameter, µm.
+    pub diameter_noise_um: f64,
+    pub seed: u64,
+}
+
+impl Default for TruthSensorParams {
+    fn default() -> Self {
+        TruthSensorParams {
+            xy_noise_um: 0.4,
+            z_noise_um: 0.4,
+            quantise: true,
+            diameter_noise_um: 0.5,
+            seed: 1,
+        }
+    }
+}
+
+/// **Test double**: reports a simulated sweep's ground truth with the
+/// AIF's errors added (z rounded to the planes d apart, Gaussian noise).
+/// Objects outside the sweep's z range or the view are not found, as with
+/// the real sensor. Fails on a sweep without truth (a real microscope).
+#[derive(Debug, Clone)]
+pub struct TruthSensor {
+    pub params: TruthSensorParams,
+    rng: Rng,
+}
+
+impl TruthSensor {
+    pub fn new(params: TruthSensorParams) -> Self {
+        let rng = Rng::new(params.seed);
+        TruthSensor { params, rng }
+    }
+
+    fn degrade(&mut self, p: [f64; 3], d: f64) -> [f64; 3] {
+        let p0 = self.params.clone();
+        let z = if p0.quantise { (p[2] / d).round() * d } else { p[2] };
+        [
+            p[0] + p0.xy_noise_um * self.rng.gauss() as f64,
+            p[1] + p0.xy_noise_um * self.rng.gauss() as f64,
+            z + p0.z_noise_um * self.rng.gauss() as f64,
+        ]
+    }
+}
+
+impl Sensor for TruthSensor {
+    fn measure(&mut self, sweep: &SweepData) -> Result<Observation> {
+        let truth = sweep.truth.as_ref().ok_or_else(|| {
+            Error::InvalidParameter("TruthSensor: the sweep carries no ground truth".into())
+        })?;
+        let mut obs = observation(sweep);
+        let d = obs.plane_um;
+        let [lo, hi] = obs.sweep_z_um;
+        let fov = obs.fov_um;
+        let seen = |p: [f64; 3]| {
+            (lo..=hi).contains(&p[2]) && (0.0..=fov[0]).contains(&p[0]) && (0.0..=fov[1]).contains(&p[1])
+        };
+        if seen(truth.left) {
+            obs.left = Some(self.degrade(truth.left, d));
+        }
+        if seen(truth.right) {
+            obs.right = Some(self.degrade(truth.right, d));
+        }
+        if seen(truth.sphere.center_um) {
+            let c = self.degrade(truth.sphere.center_um, d);
+            let dn = self.params.diameter_noise_um * self.rng.gauss() as f64;
+            obs.spheres.push(SphereObs {
+                center_um: c,
+                diameter_um: truth.sphere.diameter_um + dn,
+            });
+        }
+        Ok(obs)
+    }
+}
