@@ -57,6 +57,9 @@ pub struct PickArgs {
     /// (no rendering; for the controller and physics alone).
     #[arg(long)]
     pub truth_sensor: bool,
+    /// Print every step (state, measurements, command) on stderr.
+    #[arg(long)]
+    pub trace: bool,
     /// Longest cycle, sweeps.
     #[arg(long, value_name = "N", default_value_t = 600)]
     pub max_steps: usize,
@@ -106,6 +109,9 @@ fn trial(
         .map(|dir| Recorder::new(dir, upp, params.period_s))
         .transpose()?;
     let report = run_pick(&mut rig, &mut *sensor, params, args.max_steps, |rec, aif| {
+        if args.trace {
+            eprintln!("{}", serde_json::to_string(rec).unwrap_or_default());
+        }
         match &mut recorder {
             Some(r) => r.add(rec, aif),
             None => Ok(()),

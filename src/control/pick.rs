@@ -292,6 +292,8 @@ pub struct PickController {
     /// Goal of the current stage motion (tips' midpoint; z: the tips' mean).
     goal: Option<[f64; 3]>,
     pushes: u32,
+    /// Depth of the current push stroke, µm.
+    push_um: f64,
     /// Midpoint of the tips at the release.
     release_mid: [f64; 3],
 }
@@ -324,6 +326,7 @@ impl PickController {
             pending_finger: [0.0; 3],
             goal: None,
             pushes: 0,
+            push_um: 0.0,
             release_mid: [0.0; 3],
         })
     }
@@ -728,7 +731,10 @@ impl PickController {
                 if let Some(cmd) = self.feed_finger() {
                     return cmd;
                 }
-                self.pending_finger = [0.0, 0.0, -(r / 2.0 + 1.0)];
+                // A stroke of min(r/2, 5) µm and a bit, within the sweep.
+                let room = right[2] - obs.sweep_z_um[0] - p.edge_margin_um;
+                self.push_um = ((r / 2.0).min(5.0) + 1.0).min(room).max(0.0);
+                self.pending_finger = [0.0, 0.0, -self.push_um];
                 self.go(State::PushDown);
                 Command::Hold
             }
@@ -736,7 +742,7 @@ impl PickController {
                 if let Some(cmd) = self.feed_finger() {
                     return cmd;
                 }
-                self.pending_finger = [0.0, 0.0, r / 2.0 + 1.0];
+                self.pending_finger = [0.0, 0.0, self.push_um];
                 self.go(State::PushUp);
                 Command::Hold
             }

@@ -39,7 +39,7 @@
 //!   20 µm sphere) and then follows that finger's tip.
 //! - *Push-off* (§5.2's remedy). While a sphere is stuck and the right tip
 //!   touches it (gap ≤ D + 1.5 µm), a downward stroke of the right finger of
-//!   r/2 frees it with probability `1 − A`; it falls to the plate where it
+//!   [`push_stroke_um`] (r/2, at most 5 µm) frees it with probability `1 − A`; it falls to the plate where it
 //!   is.
 //! - *Vibration* also jitters every frame's focal plane by `vibration_um`
 //!   RMS ([`SimConfig::vibration_um`]), which degrades the HEIGHT map.
@@ -228,6 +228,12 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+/// The downward stroke of the right finger along a stuck sphere that frees
+/// it (with probability `1 − A`): half its radius, at most 5 µm.
+pub fn push_stroke_um(radius_um: f64) -> f64 {
+    (radius_um / 2.0).min(5.0)
+}
+
 impl SimRig {
     /// A trial's rig: a sphere of `diameter_um`, laid out from `seed`.
     pub fn new(diameter_um: f64, seed: u64, params: RigParams) -> Result<Self> {
@@ -243,7 +249,7 @@ impl SimRig {
         let r = diameter_um / 2.0;
         let transport = 100.0;
         let need_w = 2.0 * r + transport + 60.0;
-        let need_h = 2.0 * r + 110.0;
+        let need_h = 2.0 * r + 100.0;
         if wu < need_w || hu < need_h {
             return Err(Error::InvalidParameter(format!(
                 "rig: a {wu:.0}×{hu:.0} µm field cannot hold a {diameter_um} µm sphere, its {transport} µm transport and the fingers (needs {need_w:.0}×{need_h:.0} µm)"
@@ -272,7 +278,10 @@ impl SimRig {
         let sphere = [x0, y0, zc];
         // The hand about 100 µm beside the sphere, tips below it in the image.
         let gap0 = rng.range(diameter_um * 0.4, diameter_um * 0.8).max(12.0);
-        let cx = (x0 + r + 70.0 + rng.range(0.0, 20.0)).min(wu - 45.0);
+        // The left tip as far from the sphere as the field allows, with room
+        // for the right finger to open to D + 5 µm and more.
+        let lx = (x0 + r + 60.0 + rng.range(0.0, 20.0)).min(wu - diameter_um - 25.0);
+        let cx = lx + gap0 / 2.0;
         let ty = y0 + r + 14.0 + rng.range(0.0, 10.0);
         let zl = zc + rng.range(-3.0, 3.0);
         let zr = zl + rng.range(-6.0, 6.0);
@@ -427,10 +436,13 @@ impl SimRig {
                             Side::Left => self.left_tip(),
                             Side::Right => self.right_tip(),
                         };
-                        self.hold = Hold::Stuck {
-                            side,
-                            offset: sub(self.sphere, tip),
+                        // On the finger's inner face.
+                        let mut offset = sub(self.sphere, tip);
+                        offset[0] = match side {
+                            Side::Left => r,
+                            Side::Right => -r,
                         };
+                        self.hold = Hold::Stuck { side, offset };
                         self.event(RigEvent::Stuck { side });
                     } else {
                         self.drop_to_plate();
@@ -462,10 +474,12 @@ impl SimRig {
                     Side::Right => self.right_tip(),
                 };
                 self.sphere = add(tip, offset);
+                // The other finger stops it.
+                self.sphere[0] = self.sphere[0].max(self.left_tip()[0] + r);
                 let touching = self.right_free()[0] - self.left_tip()[0] <= self.diameter_um() + 1.5;
                 if finger_dz < 0.0 && touching {
                     self.push_acc += -finger_dz;
-                    if self.push_acc >= r / 2.0 {
+                    if self.push_acc >= push_stroke_um(r) {
                         self.push_acc = 0.0;
                         if self.rng.f64() < 1.0 - self.adhesion() {
                             self.drop_to_plate();
