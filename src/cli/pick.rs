@@ -47,6 +47,9 @@ pub struct PickArgs {
     /// Frame size, WxH (0.8 µm/px).
     #[arg(long, value_name = "WxH", default_value = "320x256")]
     pub size: String,
+    /// Depth slice spacing of the renderer, µm (default: the simulator's).
+    #[arg(long, value_name = "UM")]
+    pub slice: Option<f64>,
     /// Narrow SWING after measuring the sphere (paper B §5.2).
     #[arg(long)]
     pub adaptive_swing: bool,
@@ -71,6 +74,7 @@ fn rig_params(args: &PickArgs) -> Result<RigParams> {
         width,
         height,
         render: !args.truth_sensor,
+        slice_um: args.slice,
         ..RigParams::default()
     };
     if let Some(v) = args.vibration {

@@ -721,7 +721,8 @@ impl PickController {
                     Some(cmd) => cmd,
                     None => {
                         // Close onto the stuck sphere (the glass stops at D).
-                        self.pending_finger = [d - 1.0 - gap, 0.0, 0.0];
+                        // To 1 µm short of contact: touching, not squeezing.
+                        self.pending_finger = [d + 1.0 - gap, 0.0, 0.0];
                         self.go(State::PushClose);
                         Command::Hold
                     }

@@ -38,7 +38,7 @@
 //!   are more adhesive, §5.2; `adhesion` is the stick probability of a
 //!   20 µm sphere) and then follows that finger's tip.
 //! - *Push-off* (§5.2's remedy). While a sphere is stuck and the right tip
-//!   touches it (gap ≤ D + 1.5 µm), a downward stroke of the right finger of
+//!   touches it (gap ≤ D + 2.5 µm), a downward stroke of the right finger of
 //!   [`push_stroke_um`] (r/2, at most 5 µm) frees it with probability `1 − A`; it falls to the plate where it
 //!   is.
 //! - *Vibration* also jitters every frame's focal plane by `vibration_um`
@@ -81,6 +81,9 @@ pub struct RigParams {
     pub stage_noise_um: f64,
     /// Camera shot and read noise.
     pub camera_noise: bool,
+    /// Depth slice spacing of the renderer, µm ([`SimConfig::slice_um`];
+    /// `None`: the simulator's converged default, `max(d/2, DOF/16)`).
+    pub slice_um: Option<f64>,
     /// Render the frames (off: only [`super::TruthSensor`] can measure).
     pub render: bool,
 }
@@ -101,6 +104,7 @@ impl Default for RigParams {
             stage_scale_error: 0.01,
             stage_noise_um: 0.2,
             camera_noise: true,
+            slice_um: None,
             render: true,
         }
     }
@@ -146,6 +150,7 @@ impl RigParams {
             frame: self.frame,
             noise: self.camera_noise,
             vibration_um: self.vibration_um,
+            slice_um: self.slice_um,
             ..SimConfig::default()
         }
     }
@@ -476,7 +481,7 @@ impl SimRig {
                 self.sphere = add(tip, offset);
                 // The other finger stops it.
                 self.sphere[0] = self.sphere[0].max(self.left_tip()[0] + r);
-                let touching = self.right_free()[0] - self.left_tip()[0] <= self.diameter_um() + 1.5;
+                let touching = self.right_free()[0] - self.left_tip()[0] <= self.diameter_um() + 2.5;
                 if finger_dz < 0.0 && touching {
                     self.push_acc += -finger_dz;
                     if self.push_acc >= push_stroke_um(r) {
