@@ -82,7 +82,7 @@ impl Script {
             self.right[i] += stage_um[i] + finger_um[i];
         }
         let between = !self.ghost
-            && (self.sphere[0] - (self.left[0] + self.right[0]) / 2.0).abs() < 2.0
+            && (self.sphere[0] - self.left[0] - self.d / 2.0).abs() < 3.5
             && (self.sphere[1] - self.left[1]).abs() < self.d / 4.0;
         // The glass stops at the sphere.
         if between && (self.held || self.stuck || self.right[0] - self.left[0] < self.d) {

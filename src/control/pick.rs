@@ -271,7 +271,8 @@ pub struct Plan {
     pub sphere_um: [f64; 3],
     /// Sweeps averaged into `sphere_um` and `diameter_um`.
     pub samples: u32,
-    /// Tips' midpoint when the grasp closed.
+    /// Tips' midpoint once the grasp closed (the reference of lift,
+    /// transport and lower).
     pub grasp_mid_um: [f64; 3],
     /// The lift actually used, µm.
     pub lift_um: f64,
@@ -627,6 +628,8 @@ impl PickController {
                         "the fingers closed to {gap:.1} µm, past the {d:.1} µm sphere"
                     )));
                 }
+                // The reference of the held moves, as the tips now stand.
+                self.plan.grasp_mid_um = mid;
                 let room = obs.sweep_z_um[1] - 2.0 * p.edge_margin_um - mid[2];
                 self.plan.lift_um = p.lift_um.unwrap_or(d).min(room).max(0.0);
                 self.goal = Some(add(self.plan.grasp_mid_um, [0.0, 0.0, self.plan.lift_um]));
