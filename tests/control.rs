@@ -180,7 +180,11 @@ fn scripted_cycle_visits_every_step_in_order_within_the_speed_limit() {
     // 100 µm/s at 15 AIF/s.
     let limit = 100.0 / 15.0 + 1e-9;
     assert!(max_step(&cmds) <= limit, "{} > {limit}", max_step(&cmds));
-    assert!((s.sphere[0] - start[0] - 100.0).abs() < 1.0, "{:?}", s.sphere);
+    assert!(
+        (s.sphere[0] - start[0] - 100.0).abs() < 1.0,
+        "{:?}",
+        s.sphere
+    );
     assert!((s.sphere[2] - start[2]).abs() < 1.5, "{:?}", s.sphere);
     // One diameter up, capped by the sweep: 30 µm here.
     assert!((ctl.plan().lift_um - 30.0).abs() < 1e-9);
@@ -198,7 +202,11 @@ fn lost_tracking_aborts_after_the_limit_and_is_ridden_out_below_it() {
     let mut s = Script::new(30.0);
     s.lose_left = 20..20 + p.lost_limit as usize;
     let (_, _, ctl) = s.run(p.clone());
-    assert!(matches!(ctl.state(), State::Done(Verdict::Placed { .. })), "{:?}", ctl.state());
+    assert!(
+        matches!(ctl.state(), State::Done(Verdict::Placed { .. })),
+        "{:?}",
+        ctl.state()
+    );
 
     let mut s = Script::new(30.0);
     s.lose_left = 20..200;
@@ -248,7 +256,11 @@ fn a_stuck_sphere_is_pushed_off_and_the_cycle_ends_placed() {
         assert!(n.contains(&want), "{n:?}");
     }
     assert_eq!(ctl.pushes(), 1);
-    assert!(matches!(ctl.state(), State::Done(Verdict::Placed { .. })), "{:?}", ctl.state());
+    assert!(
+        matches!(ctl.state(), State::Done(Verdict::Placed { .. })),
+        "{:?}",
+        ctl.state()
+    );
     // Without the push-off strategy the same cycle aborts as stuck.
     let mut s = Script::new(30.0);
     s.sticky_releases = 1;
@@ -298,7 +310,11 @@ fn simulated_trial_end_to_end_per_sphere_size() {
     for (d, seed) in [(96.0, 1), (55.0, 1), (20.0, 1)] {
         let mut sensor = AifSensor::default();
         let t = sim_trial(d, seed, RigParams::default(), &mut sensor);
-        assert!(t.success, "{d} µm: {:?} {:?}", t.cause, t.report.final_state);
+        assert!(
+            t.success,
+            "{d} µm: {:?} {:?}",
+            t.cause, t.report.final_state
+        );
         let e = t.error_um.unwrap();
         assert!(e <= (d / 5.0).max(4.0), "{d} µm: placed {e} µm off");
         // At most 100 µm/s: a 100 µm transport takes 1 s at least.
@@ -370,19 +386,28 @@ fn abort_leaves_the_hand_halted_where_it_was() {
         n: 0,
     };
     let mut last_move = 0;
-    let report = run_pick(&mut r, &mut sensor, &PickParams::default(), 600, |rec, _| {
-        if matches!(rec.command, Command::Move { .. }) {
-            last_move = rec.step;
-        }
-        Ok(())
-    })
+    let report = run_pick(
+        &mut r,
+        &mut sensor,
+        &PickParams::default(),
+        600,
+        |rec, _| {
+            if matches!(rec.command, Command::Move { .. }) {
+                last_move = rec.step;
+            }
+            Ok(())
+        },
+    )
     .unwrap();
     assert!(matches!(
         report.final_state,
         State::Aborted(AbortReason::TrackingLost(_))
     ));
     assert!(r.is_halted());
-    assert!(last_move <= 30, "moved at step {last_move} after losing the finger");
+    assert!(
+        last_move <= 30,
+        "moved at step {last_move} after losing the finger"
+    );
     // A halted hand refuses motion and the microscope refuses a new sweep range.
     let (l, rt) = (r.left_tip(), r.right_tip());
     assert!(r.move_stage([1.0, 0.0, 0.0]).is_err());

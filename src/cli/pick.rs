@@ -112,15 +112,21 @@ fn trial(
     let mut recorder = record
         .map(|dir| Recorder::new(dir, upp, params.period_s))
         .transpose()?;
-    let report = run_pick(&mut rig, &mut *sensor, params, args.max_steps, |rec, aif| {
-        if args.trace {
-            eprintln!("{}", serde_json::to_string(rec).unwrap_or_default());
-        }
-        match &mut recorder {
-            Some(r) => r.add(rec, aif),
-            None => Ok(()),
-        }
-    })?;
+    let report = run_pick(
+        &mut rig,
+        &mut *sensor,
+        params,
+        args.max_steps,
+        |rec, aif| {
+            if args.trace {
+                eprintln!("{}", serde_json::to_string(rec).unwrap_or_default());
+            }
+            match &mut recorder {
+                Some(r) => r.add(rec, aif),
+                None => Ok(()),
+            }
+        },
+    )?;
     if let Some(r) = recorder {
         r.finish()?;
     }
@@ -152,7 +158,11 @@ pub fn run(args: PickArgs) -> Result<()> {
     for &d in &diameters {
         SimRig::new(d, args.seed, rig.clone()).with_context(|| format!("a {d} µm sphere"))?;
     }
-    let sensor = if args.truth_sensor { "truth-double" } else { "aif" };
+    let sensor = if args.truth_sensor {
+        "truth-double"
+    } else {
+        "aif"
+    };
     let mut summaries = Vec::new();
     for &d in &diameters {
         let t = Instant::now();
@@ -175,7 +185,10 @@ pub fn run(args: PickArgs) -> Result<()> {
                     "{d} µm seed {seed}: {} in {} sweeps{}",
                     if r.success { "placed" } else { "failed" },
                     r.report.steps,
-                    r.cause.as_deref().map(|c| format!(" ({c})")).unwrap_or_default()
+                    r.cause
+                        .as_deref()
+                        .map(|c| format!(" ({c})"))
+                        .unwrap_or_default()
                 );
             }
             results.push(r);
@@ -217,8 +230,12 @@ fn print_table(s: &[Summary], rig: &RigParams, sensor: &str) {
         rig.adhesion
     );
     row("Microsphere", &|x| format!("{} µm", x.diameter_um));
-    row("Success rate", &|x| format!("{:.0}%", 100.0 * x.success_rate));
-    row("Successes / trials", &|x| format!("{}/{}", x.successes, x.trials));
+    row("Success rate", &|x| {
+        format!("{:.0}%", 100.0 * x.success_rate)
+    });
+    row("Successes / trials", &|x| {
+        format!("{}/{}", x.successes, x.trials)
+    });
     row("Cycle s (mean/max)", &|x| {
         format!("{:.1}/{:.1}", x.cycle_s.mean, x.cycle_s.max)
     });
@@ -226,7 +243,11 @@ fn print_table(s: &[Summary], rig: &RigParams, sensor: &str) {
         format!("{:.1}/{:.1}", x.sense_ms.mean, x.sense_ms.max)
     });
     row("Control µs (mean/max)", &|x| {
-        format!("{:.1}/{:.1}", 1e3 * x.control_ms.mean, 1e3 * x.control_ms.max)
+        format!(
+            "{:.1}/{:.1}",
+            1e3 * x.control_ms.mean,
+            1e3 * x.control_ms.max
+        )
     });
     row("Push-offs (mean)", &|x| format!("{:.2}", x.pushes.mean));
     let mut causes: Vec<&String> = s.iter().flat_map(|x| x.failures.keys()).collect();

@@ -453,7 +453,11 @@ impl PickController {
     fn sphere_lost(&mut self) -> Command {
         self.lost += 1;
         if self.lost > self.params.lost_limit {
-            let what = format!("sphere not found in {} sweeps ({})", self.lost, self.state.name());
+            let what = format!(
+                "sphere not found in {} sweeps ({})",
+                self.lost,
+                self.state.name()
+            );
             self.abort(AbortReason::TrackingLost(what))
         } else {
             Command::Hold
@@ -505,18 +509,22 @@ impl PickController {
                 };
                 let [lo, hi] = obs.sweep_z_um;
                 let m = p.edge_margin_um;
-                let out: Vec<String> = [("left finger", left), ("right finger", right), ("sphere", s.center_um)]
-                    .iter()
-                    .filter(|(_, q)| {
-                        q[2] < lo + m
-                            || q[2] > hi - m
-                            || q[0] < 0.0
-                            || q[1] < 0.0
-                            || q[0] > obs.fov_um[0]
-                            || q[1] > obs.fov_um[1]
-                    })
-                    .map(|(n, q)| format!("{n} at z {:.1} µm (sweep {lo:.1}..{hi:.1})", q[2]))
-                    .collect();
+                let out: Vec<String> = [
+                    ("left finger", left),
+                    ("right finger", right),
+                    ("sphere", s.center_um),
+                ]
+                .iter()
+                .filter(|(_, q)| {
+                    q[2] < lo + m
+                        || q[2] > hi - m
+                        || q[0] < 0.0
+                        || q[1] < 0.0
+                        || q[0] > obs.fov_um[0]
+                        || q[1] > obs.fov_um[1]
+                })
+                .map(|(n, q)| format!("{n} at z {:.1} µm (sweep {lo:.1}..{hi:.1})", q[2]))
+                .collect();
                 if !out.is_empty() {
                     self.lost += 1;
                     if self.lost > p.lost_limit {

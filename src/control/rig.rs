@@ -388,7 +388,10 @@ impl SimRig {
         let r = self.radius;
         let my = (l[1] + rf[1]) / 2.0;
         let mz = (l[2] + rf[2]) / 2.0;
-        c[0] > l[0] && c[0] < l[0] + 2.0 * r + 2.0 && (c[1] - my).abs() <= 0.6 * r && (c[2] - mz).abs() <= 0.9 * r
+        c[0] > l[0]
+            && c[0] < l[0] + 2.0 * r + 2.0
+            && (c[1] - my).abs() <= 0.6 * r
+            && (c[2] - mz).abs() <= 0.9 * r
     }
 
     fn event(&mut self, e: RigEvent) {
@@ -411,7 +414,9 @@ impl SimRig {
             Hold::OnPlate => {
                 if self.squeeze() > 0.5 && self.blocks() {
                     let (l, rt) = (self.left_tip(), self.right_tip());
-                    let dz = (l[2] - self.sphere[2]).abs().max((rt[2] - self.sphere[2]).abs());
+                    let dz = (l[2] - self.sphere[2])
+                        .abs()
+                        .max((rt[2] - self.sphere[2]).abs());
                     let quality = 1.0 - dz / (self.params.grasp_z_frac * r);
                     if quality > 0.0 {
                         self.hold = Hold::Grasped {
@@ -462,7 +467,8 @@ impl SimRig {
                     };
                     if onset {
                         let margin_um = self.margin(quality);
-                        let amplitude_um = self.params.vibration_um * (self.rng.gauss() as f64).abs();
+                        let amplitude_um =
+                            self.params.vibration_um * (self.rng.gauss() as f64).abs();
                         if amplitude_um > margin_um {
                             self.drop_to_plate();
                             self.event(RigEvent::Slipped {
@@ -481,7 +487,8 @@ impl SimRig {
                 self.sphere = add(tip, offset);
                 // The other finger stops it.
                 self.sphere[0] = self.sphere[0].max(self.left_tip()[0] + r);
-                let touching = self.right_free()[0] - self.left_tip()[0] <= self.diameter_um() + 2.5;
+                let touching =
+                    self.right_free()[0] - self.left_tip()[0] <= self.diameter_um() + 2.5;
                 if finger_dz < 0.0 && touching {
                     self.push_acc += -finger_dz;
                     if self.push_acc >= push_stroke_um(r) {
@@ -505,7 +512,12 @@ impl SimRig {
     fn delivered(&mut self, delta: [f64; 3], scale: f64, noise: f64) -> [f64; 3] {
         let mut out = [0.0; 3];
         for (o, &d) in out.iter_mut().zip(&delta) {
-            *o = d * scale + if d != 0.0 { noise * self.rng.gauss() as f64 } else { 0.0 };
+            *o = d * scale
+                + if d != 0.0 {
+                    noise * self.rng.gauss() as f64
+                } else {
+                    0.0
+                };
         }
         out
     }
@@ -627,7 +639,9 @@ impl Microscope for SimRig {
         let cfg = self.params.sim_config(0, swing_um);
         cfg.validate()?;
         if !z0_um.is_finite() {
-            return Err(Error::InvalidParameter(format!("rig: sweep start {z0_um} µm")));
+            return Err(Error::InvalidParameter(format!(
+                "rig: sweep start {z0_um} µm"
+            )));
         }
         self.z0 = z0_um;
         self.swing = swing_um;

@@ -272,9 +272,8 @@ pub fn summarize(
     let col = |f: &dyn Fn(&TrialResult) -> f64| -> Spread {
         Spread::of(&trials.iter().map(f).collect::<Vec<_>>())
     };
-    let max_of = |f: &dyn Fn(&TrialResult) -> f64| -> f64 {
-        trials.iter().map(f).fold(0.0, f64::max)
-    };
+    let max_of =
+        |f: &dyn Fn(&TrialResult) -> f64| -> f64 { trials.iter().map(f).fold(0.0, f64::max) };
     Summary {
         diameter_um,
         trials: trials.len(),

@@ -172,7 +172,11 @@ impl TruthSensor {
 
     fn degrade(&mut self, p: [f64; 3], d: f64) -> [f64; 3] {
         let p0 = self.params.clone();
-        let z = if p0.quantise { (p[2] / d).round() * d } else { p[2] };
+        let z = if p0.quantise {
+            (p[2] / d).round() * d
+        } else {
+            p[2]
+        };
         [
             p[0] + p0.xy_noise_um * self.rng.gauss() as f64,
             p[1] + p0.xy_noise_um * self.rng.gauss() as f64,
@@ -191,7 +195,9 @@ impl Sensor for TruthSensor {
         let [lo, hi] = obs.sweep_z_um;
         let fov = obs.fov_um;
         let seen = |p: [f64; 3]| {
-            (lo..=hi).contains(&p[2]) && (0.0..=fov[0]).contains(&p[0]) && (0.0..=fov[1]).contains(&p[1])
+            (lo..=hi).contains(&p[2])
+                && (0.0..=fov[0]).contains(&p[0])
+                && (0.0..=fov[1]).contains(&p[1])
         };
         if seen(truth.left) {
             obs.left = Some(self.degrade(truth.left, d));
