@@ -104,8 +104,8 @@ impl Script {
                     self.stuck = true;
                 }
             } else {
-                for i in 0..3 {
-                    self.sphere[i] += stage_um[i];
+                for (s, d) in self.sphere.iter_mut().zip(stage_um) {
+                    *s += d;
                 }
             }
         } else if squeezed && !self.slips && finger_um[0] < 0.0 {

@@ -81,7 +81,7 @@ impl Sensor for AifSensor {
         .with_swing(sweep.geometry.swing_um as f32);
         let t = Instant::now();
         if self.stacker.as_ref().is_none_or(|(c, _)| *c != config) {
-            self.stacker = Some((config.clone(), Stacker::new(config, self.backend)?));
+            self.stacker = Some((config, Stacker::new(config, self.backend)?));
         }
         let (_, stacker) = self.stacker.as_mut().ok_or(Error::EmptyStack)?;
         for (f, &k) in sweep.frames.iter().zip(&sweep.plane_index) {
