@@ -567,9 +567,10 @@ impl PickController {
             State::AdaptSwing => {
                 let lift = p.lift_um.unwrap_or(d);
                 let z_low = self.plan.sphere_um[2].min(mid[2]);
-                // Tips and sphere from 2 margins below, the lift and a band
-                // of finger above (LTPM fits the inner lines near the tip).
-                let need = lift + 4.0 * p.edge_margin_um + (d / 2.0).min(10.0);
+                // Room below the tips for a push-off stroke, margins at both
+                // ends, the lift above.
+                let push = (r / 2.0).min(5.0) + 1.0;
+                let need = lift + 4.0 * p.edge_margin_um + push;
                 let swing = [20.0, 40.0, 60.0, 80.0, 100.0]
                     .into_iter()
                     .find(|&s| s >= need)
@@ -580,7 +581,7 @@ impl PickController {
                     return Command::Hold; // no narrower sweep holds it
                 }
                 Command::SetSweep {
-                    z0_um: z_low - 2.0 * p.edge_margin_um,
+                    z0_um: z_low - 2.0 * p.edge_margin_um - push,
                     swing_um: swing,
                 }
             }
