@@ -451,3 +451,93 @@ fn bad_parameters_are_errors_not_panics() {
     assert!(s.measure(&sweep).is_err());
     assert!(AifSensor::default().measure(&sweep).is_err());
 }
+
+fn allfocus(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_allfocus"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn cli_pick_json_is_one_object_per_size_with_the_contract_fields() {
+    let out = allfocus(&[
+        "pick",
+        "--sim",
+        "--truth-sensor",
+        "--diameter",
+        "20",
+        "--trials",
+        "4",
+        "--seed",
+        "7",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text.lines().count(), 1, "{text}");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["diameter_um"], 20.0);
+    assert_eq!(v["trials"], 4);
+    let s = v["successes"].as_u64().unwrap();
+    let failed: u64 = v["failures"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|c| c.as_u64().unwrap())
+        .sum();
+    assert_eq!(s + failed, 4);
+    assert!((v["success_rate"].as_f64().unwrap() - s as f64 / 4.0).abs() < 1e-12);
+    let (mean, max) = (
+        v["cycle_s"]["mean"].as_f64().unwrap(),
+        v["cycle_s"]["max"].as_f64().unwrap(),
+    );
+    assert!(mean > 1.0 && max >= mean, "{mean} {max}");
+}
+
+#[test]
+fn cli_pick_records_overlays_and_an_apng_and_fails_in_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    let out = allfocus(&[
+        "pick",
+        "--sim",
+        "--diameter",
+        "55",
+        "--trials",
+        "1",
+        "--max-steps",
+        "4",
+        "--record",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut names: Vec<String> = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["pick.png", "step_0000.png", "step_0001.png", "step_0002.png", "step_0003.png"]
+    );
+    let apng = std::fs::read(rec.join("pick.png")).unwrap();
+    let count = |tag: &[u8]| apng.windows(4).filter(|w| *w == tag).count();
+    assert_eq!(count(b"acTL"), 1);
+    assert_eq!(count(b"fcTL"), 4);
+    let frame = allfocus::io::read_image(rec.join("step_0000.png")).unwrap();
+    assert_eq!((frame.width(), frame.height()), (320, 256));
+    assert_eq!(frame.format(), allfocus::PixelFormat::Rgb8);
+
+    for bad in [
+        &["pick", "--diameter", "20"][..],
+        &["pick", "--sim", "--diameter", "500"][..],
+        &["pick", "--sim", "--trials", "0"][..],
+    ] {
+        let out = allfocus(bad);
+        assert!(!out.status.success());
+        let err = String::from_utf8(out.stderr).unwrap();
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(err.starts_with("error: "), "{err}");
+    }
+}

@@ -777,10 +777,17 @@ impl PickController {
                 }
             }
             State::Verify => {
-                let Some(s) = self.find_sphere(obs, Some(self.plan.target_um)) else {
+                // The sphere nearest the target, however far (it may have
+                // slipped on the way).
+                let t = self.plan.target_um;
+                let Some(s) = obs
+                    .spheres
+                    .iter()
+                    .min_by(|a, b| dist_xy(a.center_um, t).total_cmp(&dist_xy(b.center_um, t)))
+                    .copied()
+                else {
                     return self.sphere_lost();
                 };
-                let t = self.plan.target_um;
                 let error = norm(sub(s.center_um, t));
                 let tol = p.place_tol_um.unwrap_or((d / 5.0).max(4.0));
                 self.state = State::Done(if error <= tol {
