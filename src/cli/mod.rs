@@ -16,9 +16,11 @@ pub mod demo_cmd;
 pub mod eval;
 pub mod info;
 pub mod live;
+pub mod locate;
 pub mod pick;
 pub mod simulate;
 pub mod stack;
+pub mod track;
 
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
