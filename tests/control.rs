@@ -473,7 +473,11 @@ fn cli_pick_json_is_one_object_per_size_with_the_contract_fields() {
         "7",
         "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8(out.stdout).unwrap();
     assert_eq!(text.lines().count(), 1, "{text}");
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -511,7 +515,11 @@ fn cli_pick_records_overlays_and_an_apng_and_fails_in_one_line() {
         "--record",
         rec.to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut names: Vec<String> = std::fs::read_dir(&rec)
         .unwrap()
         .map(|e| e.unwrap().file_name().into_string().unwrap())
@@ -519,14 +527,20 @@ fn cli_pick_records_overlays_and_an_apng_and_fails_in_one_line() {
     names.sort();
     assert_eq!(
         names,
-        ["pick.png", "step_0000.png", "step_0001.png", "step_0002.png", "step_0003.png"]
+        [
+            "pick.png",
+            "step_0000.png",
+            "step_0001.png",
+            "step_0002.png",
+            "step_0003.png"
+        ]
     );
     let apng = std::fs::read(rec.join("pick.png")).unwrap();
     let count = |tag: &[u8]| apng.windows(4).filter(|w| *w == tag).count();
     assert_eq!(count(b"acTL"), 1);
     assert_eq!(count(b"fcTL"), 4);
     let frame = allfocus::io::read_image(rec.join("step_0000.png")).unwrap();
-    assert_eq!((frame.width(), frame.height()), (320, 256));
+    assert_eq!((frame.width(), frame.height()), (336, 256));
     assert_eq!(frame.format(), allfocus::PixelFormat::Rgb8);
 
     for bad in [

@@ -45,7 +45,7 @@ pub struct PickArgs {
     #[arg(long, value_name = "K", default_value_t = 1.0)]
     pub harsh: f64,
     /// Frame size, WxH (0.8 µm/px).
-    #[arg(long, value_name = "WxH", default_value = "320x256")]
+    #[arg(long, value_name = "WxH", default_value = "336x256")]
     pub size: String,
     /// Depth slice spacing of the renderer, µm (default: the simulator's).
     #[arg(long, value_name = "UM")]

@@ -54,8 +54,9 @@ use crate::sim::{self, Scene, SimConfig};
 /// The rig's documented parameters.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RigParams {
-    /// Frame size, px (0.8 µm/px with the default optics: 320×256 px is a
-    /// 256×205 µm field, enough for a 96 µm sphere and its 100 µm transport).
+    /// Frame size, px (0.8 µm/px with the default optics: 336×256 px is a
+    /// 269×205 µm field, enough for a 96 µm sphere, its 100 µm transport and
+    /// the fingers beside it).
     pub width: u32,
     pub height: u32,
     /// SWING at the start, µm (80, paper B §5.2).
@@ -91,7 +92,7 @@ pub struct RigParams {
 impl Default for RigParams {
     fn default() -> Self {
         RigParams {
-            width: 320,
+            width: 336,
             height: 256,
             swing_um: 80.0,
             frame: 2,
@@ -233,6 +234,10 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+/// Field kept between a tip and the image's side edge at the grasp, µm:
+/// LTPM needs the glass near the tip (its 80 px fit) inside the image.
+pub const FINGER_ROOM_UM: f64 = 25.0;
+
 /// The downward stroke of the right finger along a stuck sphere that frees
 /// it (with probability `1 − A`): half its radius, at most 5 µm.
 pub fn push_stroke_um(radius_um: f64) -> f64 {
@@ -253,7 +258,7 @@ impl SimRig {
         let (wu, hu) = (params.width as f64 * upp, params.height as f64 * upp);
         let r = diameter_um / 2.0;
         let transport = 100.0;
-        let need_w = 2.0 * r + transport + 60.0;
+        let need_w = 2.0 * r + transport + 5.0 + 2.0 * FINGER_ROOM_UM;
         let need_h = 2.0 * r + 100.0;
         if wu < need_w || hu < need_h {
             return Err(Error::InvalidParameter(format!(
@@ -277,7 +282,9 @@ impl SimRig {
         };
         let mut rng = Rng::stream(seed, &[0x9_1C4, diameter_um.to_bits()]);
         let z_top = cfg.z_top_um();
-        let x0 = r + 4.0 + rng.range(0.0, 6.0);
+        // Room on the left for the left finger (its tip and the leaning
+        // glass LTPM fits) when the sphere lies between the fingers.
+        let x0 = r + 2.5 + FINGER_ROOM_UM + rng.range(0.0, 4.0);
         let y0 = (r + 4.0).max(0.2 * hu) + rng.range(0.0, 5.0);
         let zc = rng.range(0.2, 0.3) * z_top;
         let sphere = [x0, y0, zc];
