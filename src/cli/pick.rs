@@ -180,7 +180,7 @@ pub fn run(args: PickArgs) -> Result<()> {
             let seed = args.seed + i as u64;
             let r = trial(d, seed, &rig, &params, &args, record.flatten())
                 .with_context(|| format!("trial {i} ({d} µm, seed {seed})"))?;
-            if !args.json {
+            {
                 log::info!(
                     "{d} µm seed {seed}: {} in {} sweeps{}",
                     if r.success { "placed" } else { "failed" },
