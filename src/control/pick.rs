@@ -18,7 +18,7 @@
 //! | [`State::Transport`] | stage: 100 µm in x (Step 3, Fig. 13e) | within `tol_xy` |
 //! | [`State::Lower`] | stage: down by the lift (Step 4) | within `tol_z` |
 //! | [`State::Release`] | fine module: gap back to D + 5 µm (Fig. 13f) | within `tol_xy` |
-//! | [`State::Probe`] | stage: backs `probe_um` away in y; a sphere that follows is stuck to a finger | done |
+//! | [`State::Probe`] | stage: backs away in y by `max(probe_um, r + clearance)`; a sphere that follows by half that is stuck to a finger | done |
 //! | [`State::Return`], [`State::PushClose`], [`State::PushDown`], [`State::PushUp`] | push-off (§5.2's remedy): back over the sphere, the right finger closes on it and slides down and up along it, then Release and Probe again | `max_pushes` |
 //! | [`State::Retreat`] | stage: tips clear of the sphere | within tolerance |
 //! | [`State::Verify`] | measures where the sphere ended up | [`Verdict`] |
@@ -58,7 +58,8 @@ pub struct PickParams {
     pub tol_z_um: Option<f64>,
     /// Gap kept between the tips and the sphere's edge on the way in and out, µm.
     pub clearance_um: f64,
-    /// How far the hand backs off after a release to see whether the sphere follows, µm.
+    /// Least distance the hand backs off after a release to see whether the
+    /// sphere follows, µm (at least r + clearance is used).
     pub probe_um: f64,
     /// Whether a stuck sphere is pushed off with the other finger (§5.2).
     pub push_off: bool,
@@ -377,6 +378,16 @@ impl PickController {
         } else {
             v
         }
+    }
+
+    /// How far the hand backs off after a release: `probe_um`, or clear of
+    /// the sphere (r + clearance) if that is farther, so that a sphere that
+    /// follows moves by much more than the sphere search's error beside the
+    /// glass.
+    fn probe_um(&self) -> f64 {
+        self.params
+            .probe_um
+            .max(self.plan.diameter_um / 2.0 + self.params.clearance_um)
     }
 
     fn tol_z(&self, obs: &Observation) -> f64 {
@@ -698,7 +709,7 @@ impl PickController {
                 if e.abs() <= p.tol_xy_um {
                     self.release_mid = mid;
                     self.go(State::Probe);
-                    self.goal = Some(add(mid, [0.0, p.probe_um, 0.0]));
+                    self.goal = Some(add(mid, [0.0, self.probe_um(), 0.0]));
                     return Command::Hold;
                 }
                 self.finger([e, 0.0, 0.0])
@@ -711,7 +722,7 @@ impl PickController {
                 let Some(s) = self.find_sphere(obs, Some(self.plan.target_um)) else {
                     return self.sphere_lost();
                 };
-                let followed = s.center_um[1] - self.release_mid[1] > p.probe_um / 2.0;
+                let followed = s.center_um[1] - self.release_mid[1] > self.probe_um() / 2.0;
                 if !followed {
                     let g = [mid[0], self.plan.target_um[1] + r + p.clearance_um, mid[2]];
                     self.go(State::Retreat);
