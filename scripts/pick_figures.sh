@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Pick-and-place figures of docs/accuracy.md, "Pick-and-place (issue #6)":
 # paper B Table 3's three sphere sizes, 20 trials each, on the simulated rig
-# (320x256 px at 0.8 µm/px, SWING 80 µm, FRAME 2), measured by the real AIF
+# (336x256 px at 0.8 µm/px, SWING 80 µm, FRAME 2), measured by the real AIF
 # sensor (CPU stack + LTPM + sphere search), with the default vibration and
 # adhesion, with both doubled, and with adaptive SWING.
 # Usage: scripts/pick_figures.sh [OUTDIR]
