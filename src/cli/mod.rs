@@ -17,6 +17,7 @@ pub mod eval;
 pub mod info;
 pub mod live;
 pub mod locate;
+pub mod pick;
 pub mod simulate;
 pub mod stack;
 pub mod track;
