@@ -92,7 +92,25 @@ impl Sensor for AifSensor {
         let t = Instant::now();
         let mut obs = observation(sweep);
         let g = &sweep.geometry;
-        match locate_fingers(&result, g, &self.ltpm) {
+        let mut ltpm = self.ltpm.clone();
+        match locate_spheres(&result, g, &self.spheres) {
+            Ok(found) => {
+                // A sphere's rim is not a finger's line (LTPM would group
+                // its near-vertical arcs with the fingers').
+                ltpm.exclude_circles
+                    .extend(found.iter().map(|s| (s.center_px, s.radius_px)));
+                obs.spheres = found
+                    .iter()
+                    .map(|s| SphereObs {
+                        center_um: s.center_um,
+                        diameter_um: 2.0 * s.radius_um,
+                    })
+                    .collect()
+            }
+            Err(Error::NotFound(_)) => {}
+            Err(e) => return Err(e),
+        }
+        match locate_fingers(&result, g, &ltpm) {
             Ok(tips) => {
                 for tip in tips {
                     match tip.name.as_str() {
@@ -101,19 +119,6 @@ impl Sensor for AifSensor {
                         _ => {}
                     }
                 }
-            }
-            Err(Error::NotFound(_)) => {}
-            Err(e) => return Err(e),
-        }
-        match locate_spheres(&result, g, &self.spheres) {
-            Ok(found) => {
-                obs.spheres = found
-                    .iter()
-                    .map(|s| SphereObs {
-                        center_um: s.center_um,
-                        diameter_um: 2.0 * s.radius_um,
-                    })
-                    .collect()
             }
             Err(Error::NotFound(_)) => {}
             Err(e) => return Err(e),

@@ -60,6 +60,10 @@ pub struct LtpmParams {
     pub canny_high: f32,
     /// Only look inside this rectangle of the image (a tracking window).
     pub window: Option<Rect>,
+    /// Circles (centre, radius in pixels; e.g. the spheres found in the same
+    /// sweep) whose outline explains a line: a segment whose end points and
+    /// middle all lie within 3 px of one is a sphere's rim, not a finger's.
+    pub exclude_circles: Vec<([f64; 2], f64)>,
     /// Treat the lines as one micropipette rather than two fingers.
     pub pipette: bool,
     /// Which map the inclined-line fit reads: the sub-plane depth map by
@@ -82,6 +86,7 @@ impl Default for LtpmParams {
             canny_low: 20.0,
             canny_high: 50.0,
             window: None,
+            exclude_circles: Vec::new(),
             pipette: false,
             refine_tip: true,
             z_source: ZSource::Depth,
@@ -295,6 +300,17 @@ pub fn line_type(
     }
 }
 
+/// Whether the segment a–b lies on one of the circles (ends and middle
+/// within 3 px of its outline).
+fn on_a_circle(a: [f64; 2], b: [f64; 2], circles: &[([f64; 2], f64)]) -> bool {
+    let m = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
+    circles.iter().any(|&(c, r)| {
+        [a, b, m]
+            .iter()
+            .all(|p| ((p[0] - c[0]).hypot(p[1] - c[1]) - r).abs() <= 3.0)
+    })
+}
+
 /// The typed, roughly vertical lines of an AIF image (steps 1 and 3).
 pub fn detect_lines(aif: &Frame, params: &LtpmParams) -> Result<Vec<FingerLine>> {
     detect_lines_gray(&vision::to_gray8(aif), params)
@@ -319,7 +335,7 @@ fn detect_lines_gray(gray: &vision::GrayImage, params: &LtpmParams) -> Result<Ve
         let a = [s.p0[0] + off[0], s.p0[1] + off[1]];
         let b = [s.p1[0] + off[0], s.p1[1] + off[1]];
         let tilt = (b[0] - a[0]).abs().atan2((b[1] - a[1]).abs());
-        if tilt > max_tilt {
+        if tilt > max_tilt || on_a_circle(a, b, &params.exclude_circles) {
             continue;
         }
         if let Some(t) = line_type(gray, a, b, params.type_offset_px, params.min_contrast) {
