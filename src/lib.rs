@@ -28,6 +28,7 @@ pub mod ffi;
 pub mod focus;
 pub mod frame;
 pub mod gpu;
+pub mod hand;
 pub mod io;
 pub mod locate;
 pub mod sim;

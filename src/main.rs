@@ -40,6 +40,8 @@ enum Command {
     Live(cli::live::LiveArgs),
     /// Render a simulated focal stack with its ground truth.
     Simulate(cli::simulate::SimulateArgs),
+    /// Paper A's automated initial setup (FAM fine adjustment, Jacobian calibration) on the simulated rig.
+    Setup(cli::setup::SetupArgs),
     /// Score a stack result against a simulated stack's ground truth.
     Eval(cli::eval::EvalArgs),
 }
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Live(args) => cli::live::run_live(&args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Eval(args) => cli::eval::run(args),
+        Command::Setup(args) => cli::setup::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

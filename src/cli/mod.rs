@@ -16,6 +16,7 @@ pub mod demo_cmd;
 pub mod eval;
 pub mod info;
 pub mod live;
+pub mod setup;
 pub mod simulate;
 pub mod stack;
 
