@@ -26,7 +26,12 @@ fn compose(c: [f64; 3], t: [[f64; 3]; 3]) -> [f64; 3] {
 
 #[test]
 fn eq2_recovers_coefficients_and_eq3_accepts_feasible() {
-    for c in [[0.5, 0.1, -0.2], [0.0, -0.5, 0.5], [1.0, 0.5, -0.5], [0.37, -0.41, 0.03]] {
+    for c in [
+        [0.5, 0.1, -0.2],
+        [0.0, -0.5, 0.5],
+        [1.0, 0.5, -0.5],
+        [0.37, -0.41, 0.03],
+    ] {
         let d = compose(c, T);
         let got = solve_coefficients(d, T).unwrap();
         for k in 0..3 {
@@ -65,7 +70,10 @@ fn eq2_detects_degenerate_workspaces() {
     // t3 in the plane of t1 and t2.
     let t3 = std::array::from_fn(|i| 0.3 * T[0][i] + 0.7 * T[1][i]);
     let e = solve_coefficients([1.0, 2.0, 3.0], [T[0], T[1], t3]).unwrap_err();
-    assert!(matches!(&e, Error::InvalidParameter(m) if m.contains("degenerate")), "{e}");
+    assert!(
+        matches!(&e, Error::InvalidParameter(m) if m.contains("degenerate")),
+        "{e}"
+    );
     // A piezo that moved nothing.
     let e = solve_coefficients([1.0, 2.0, 3.0], [T[0], [0.0; 3], T[2]]).unwrap_err();
     assert!(matches!(e, Error::InvalidParameter(_)));
@@ -77,7 +85,10 @@ fn eq2_detects_degenerate_workspaces() {
 fn coefficients_map_to_documented_volts() {
     assert_eq!(coefficients_to_volts([0.0, 0.0, 0.0]), fam::REST_VOLTS);
     assert_eq!(coefficients_to_volts([1.0, 0.5, -0.5]), [150.0, 0.0, 150.0]);
-    assert_eq!(coefficients_to_volts([0.5, -0.25, 0.25]), [75.0, 112.5, 37.5]);
+    assert_eq!(
+        coefficients_to_volts([0.5, -0.25, 0.25]),
+        [75.0, 112.5, 37.5]
+    );
 }
 
 #[test]
@@ -141,14 +152,21 @@ fn jacobian_noisy_recovery_within_bound() {
         .map(|_| {
             let p = std::array::from_fn(|_| rng.range(0.0, 20.0));
             let x = apply(&j, x0, p);
-            (p, std::array::from_fn(|i| x[i] + sigma * rng.gauss() as f64))
+            (
+                p,
+                std::array::from_fn(|i| x[i] + sigma * rng.gauss() as f64),
+            )
         })
         .collect();
     let fit = fit_jacobian(&samples).unwrap();
     // σ_J ≈ σ / (σ_p·√n) = 0.1 / (5.8·5) ≈ 0.0035 µm/µm; 6σ.
     for r in 0..3 {
         for c in 0..3 {
-            assert!((fit.jacobian[r][c] - j[r][c]).abs() < 0.02, "{:?} vs {j:?}", fit.jacobian);
+            assert!(
+                (fit.jacobian[r][c] - j[r][c]).abs() < 0.02,
+                "{:?} vs {j:?}",
+                fit.jacobian
+            );
         }
     }
     // The residual of the fit is the noise: RMS ≈ σ·√3·√((n−4)/n).
@@ -161,7 +179,10 @@ fn jacobian_noisy_recovery_within_bound() {
         .sum::<f64>()
         / samples.len() as f64)
         .sqrt();
-    assert!(rms > 0.5 * sigma * 3f64.sqrt() && rms < 1.5 * sigma * 3f64.sqrt(), "{rms}");
+    assert!(
+        rms > 0.5 * sigma * 3f64.sqrt() && rms < 1.5 * sigma * 3f64.sqrt(),
+        "{rms}"
+    );
 }
 
 #[test]
@@ -176,7 +197,10 @@ fn rank_deficient_samples_are_rejected() {
         })
         .collect();
     let e = fit_jacobian(&samples).unwrap_err();
-    assert!(matches!(&e, Error::InvalidParameter(m) if m.contains("rank-deficient")), "{e}");
+    assert!(
+        matches!(&e, Error::InvalidParameter(m) if m.contains("rank-deficient")),
+        "{e}"
+    );
     let e = fit_jacobian(&samples[..3]).unwrap_err();
     assert!(matches!(e, Error::InvalidParameter(_)));
 }
@@ -201,7 +225,10 @@ fn command_inverts_the_jacobian_within_limits_and_round_trips_json() {
         assert!((cmd.volts[i] - v).abs() < 1e-9 && (0.0..=150.0).contains(&cmd.volts[i]));
     }
     let e = cal.command([100.0, 0.0, 0.0]).unwrap_err();
-    assert!(matches!(&e, Error::InvalidParameter(m) if m.contains("channel 0")), "{e}");
+    assert!(
+        matches!(&e, Error::InvalidParameter(m) if m.contains("channel 0")),
+        "{e}"
+    );
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("cal.json");
     cal.save(&path).unwrap();
@@ -233,7 +260,10 @@ fn simulated_piezo_has_hysteresis_and_the_servo_beats_it() {
     assert!(bank.apply(0, 151.0).is_err());
     assert!(bank.apply(3, 10.0).is_err());
     let e = servo(bank, 0, 25.0, stroke / 150.0, &ServoOptions::default()).unwrap_err();
-    assert!(matches!(&e, Error::Device(m) if m.contains("cannot reach")), "{e}");
+    assert!(
+        matches!(&e, Error::Device(m) if m.contains("cannot reach")),
+        "{e}"
+    );
 }
 
 fn small_rig(stuck: Option<(SimBank, usize)>) -> SimRig {
@@ -254,7 +284,10 @@ fn a_fam_piezo_that_does_not_move_is_a_device_error() {
         ..FineAdjustOptions::default()
     };
     let e = fam::fine_adjust(&mut rig, &mut sensor, &opts, &mut |_| {}).unwrap_err();
-    assert!(matches!(&e, Error::Device(m) if m.contains("PZT1") && m.contains("does not move")), "{e}");
+    assert!(
+        matches!(&e, Error::Device(m) if m.contains("PZT1") && m.contains("does not move")),
+        "{e}"
+    );
 }
 
 #[test]
@@ -262,9 +295,19 @@ fn a_module_piezo_that_does_not_move_is_a_device_error() {
     let mut rig = small_rig(Some((SimBank::LowerModule, 2)));
     let tip = rig.true_tip(Needle::Lower);
     let mut sensor = TruthSensor::new(1, 0.3, 0.5);
-    let e = calib::calibrate(&mut rig, &mut sensor, Needle::Lower, tip, &CalibrationOptions::default(), &mut |_| {})
-        .unwrap_err();
-    assert!(matches!(&e, Error::Device(m) if m.contains("channel 2") && m.contains("does not move")), "{e}");
+    let e = calib::calibrate(
+        &mut rig,
+        &mut sensor,
+        Needle::Lower,
+        tip,
+        &CalibrationOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&e, Error::Device(m) if m.contains("channel 2") && m.contains("does not move")),
+        "{e}"
+    );
     assert_eq!(rig.renders(), 0, "it stopped before any sweep");
 }
 
@@ -275,9 +318,19 @@ fn a_tip_lost_from_view_is_not_found() {
     // The guess is 200 µm off in z: the sweep around it does not hold the tip.
     tip[2] += 200.0;
     let mut sensor = TruthSensor::new(1, 0.3, 0.5);
-    let e = calib::calibrate(&mut rig, &mut sensor, Needle::Lower, tip, &CalibrationOptions::default(), &mut |_| {})
-        .unwrap_err();
-    assert!(matches!(&e, Error::NotFound(m) if m.contains("lower")), "{e}");
+    let e = calib::calibrate(
+        &mut rig,
+        &mut sensor,
+        Needle::Lower,
+        tip,
+        &CalibrationOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&e, Error::NotFound(m) if m.contains("lower")),
+        "{e}"
+    );
     // A wide sweep that misses both needles fails the fine adjustment the same way.
     let opts = FineAdjustOptions {
         wide: allfocus::hand::SweepSpec {
@@ -299,20 +352,32 @@ fn full_setup<S: TipSensor>(sensor: &mut S, seed: u64) {
         ..SimRigParams::default()
     })
     .unwrap();
-    let fa = fam::fine_adjust(&mut rig, sensor, &FineAdjustOptions::default(), &mut |_| {}).unwrap();
+    let fa =
+        fam::fine_adjust(&mut rig, sensor, &FineAdjustOptions::default(), &mut |_| {}).unwrap();
     assert!(fa.feasible, "seed {seed}: {:?}", fa.hint);
     let (u, l) = (rig.true_tip(Needle::Upper), rig.true_tip(Needle::Lower));
     for i in 0..3 {
         let truth = l[i] - u[i];
-        assert!(truth.abs() <= 2.5, "seed {seed}: true residual {:?}", [l[0] - u[0], l[1] - u[1], l[2] - u[2]]);
-        assert!((fa.residual_um[i] - truth).abs() <= 2.5, "measured {:?} vs true {truth}", fa.residual_um);
+        assert!(
+            truth.abs() <= 2.5,
+            "seed {seed}: true residual {:?}",
+            [l[0] - u[0], l[1] - u[1], l[2] - u[2]]
+        );
+        assert!(
+            (fa.residual_um[i] - truth).abs() <= 2.5,
+            "measured {:?} vs true {truth}",
+            fa.residual_um
+        );
     }
     // The measured workspace directions (tip µm per gauge µm) are those of
     // the hidden FAM within 2 % (the vectors' lengths are the gauge ranges,
     // which hysteresis makes shorter than the nominal strokes).
     for k in 0..3 {
         let m = fa.workspace[k].per_gauge_um;
-        let e = (0..3).map(|i| (m[i] - rig.fam_dirs[k][i]).powi(2)).sum::<f64>().sqrt();
+        let e = (0..3)
+            .map(|i| (m[i] - rig.fam_dirs[k][i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         assert!(e < 0.02, "t{}: {m:?} vs {:?}", k + 1, rig.fam_dirs[k]);
     }
     let opts = CalibrationOptions {
@@ -320,10 +385,26 @@ fn full_setup<S: TipSensor>(sensor: &mut S, seed: u64) {
         seed,
         ..CalibrationOptions::default()
     };
-    let rep = calib::calibrate(&mut rig, sensor, Needle::Lower, fa.initial_lower_um, &opts, &mut |_| {}).unwrap();
+    let rep = calib::calibrate(
+        &mut rig,
+        sensor,
+        Needle::Lower,
+        fa.initial_lower_um,
+        &opts,
+        &mut |_| {},
+    )
+    .unwrap();
     assert_eq!(rep.samples.len(), 25);
-    assert!(rep.reprojection_error_um.mean <= 0.9, "{:?}", rep.reprojection_error_um);
-    assert!(rep.instruction_error_um.mean <= 1.8, "{:?}", rep.instruction_error_um);
+    assert!(
+        rep.reprojection_error_um.mean <= 0.9,
+        "{:?}",
+        rep.reprojection_error_um
+    );
+    assert!(
+        rep.instruction_error_um.mean <= 1.8,
+        "{:?}",
+        rep.instruction_error_um
+    );
     // The fitted Jacobian is the hidden one within 5 % of its norm.
     let jt = rig.modules[1].jacobian;
     let jn = jt.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();

@@ -48,12 +48,16 @@ pub struct SetupArgs {
     #[arg(long)]
     pub truth_sensor: bool,
     /// Skip the calibration (fine adjustment only).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "calibration_only")]
     pub no_calibration: bool,
+    /// Skip the fine adjustment: locate the tips once, calibrate with the FAM
+    /// at rest (for the error tables of docs/accuracy.md).
+    #[arg(long)]
+    pub calibration_only: bool,
 }
 
 #[derive(serde::Serialize)]
-struct FineJson<'a> {
+struct FineJson {
     feasible: bool,
     alpha: f64,
     beta: f64,
@@ -66,7 +70,7 @@ struct FineJson<'a> {
     d_um: [f64; 3],
     workspace_um: [[f64; 3]; 3],
     true_workspace_um: [[f64; 3]; 3],
-    message: Option<&'a str>,
+    message: Option<String>,
     refinements: usize,
     sweeps: usize,
     seconds: f64,
@@ -115,8 +119,14 @@ pub fn run(args: SetupArgs) -> Result<()> {
     }
 }
 
-fn run_with<S: TipSensor>(args: SetupArgs, mut rig: SimRig, mut sensor: S, sensor_name: &str) -> Result<()> {
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+fn run_with<S: TipSensor>(
+    args: SetupArgs,
+    mut rig: SimRig,
+    mut sensor: S,
+    sensor_name: &str,
+) -> Result<()> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let t_all = Instant::now();
     say!(
         "simulated rig, seed {}: {}x{} camera, hysteresis {:.2}, mount play ±{} µm, gauge noise {} µm; sensor: {sensor_name}",
@@ -131,43 +141,18 @@ fn run_with<S: TipSensor>(args: SetupArgs, mut rig: SimRig, mut sensor: S, senso
         say!("[{:6.1} s] {step}: {m}", t_all.elapsed().as_secs_f64());
     };
 
-    let t0 = Instant::now();
-    let fa = fam::fine_adjust(&mut rig, &mut sensor, &FineAdjustOptions::default(), &mut |m| {
-        progress("fine adjustment", m)
-    })
-    .context("fine adjustment")?;
-    let fa_s = t0.elapsed().as_secs_f64();
-    let truth = rig.ground_truth().unwrap_or_default();
-    let tip = |n: &str| truth.iter().find(|t| t.name == n).map(|t| t.tip_um).unwrap_or([f64::NAN; 3]);
-    let (tu, tl) = (tip("upper"), tip("lower"));
-    let true_residual = [tl[0] - tu[0], tl[1] - tu[1], tl[2] - tu[2]];
-    if fa.feasible {
+    let (fine, lower_guess, clear) = if args.calibration_only {
         progress(
-            "fine adjustment",
-            &format!(
-                "done: measured residual ({:.2}, {:.2}, {:.2}) µm, true ({:.2}, {:.2}, {:.2}) µm",
-                fa.residual_um[0], fa.residual_um[1], fa.residual_um[2], true_residual[0], true_residual[1], true_residual[2]
-            ),
+            "calibration",
+            "locating both tips (wide sweep), FAM at rest",
         );
-    }
-    let fine = FineJson {
-        feasible: fa.feasible,
-        alpha: fa.alpha,
-        beta: fa.beta,
-        gamma: fa.gamma,
-        voltages_v: fa.voltages_v,
-        residual_um: fa.residual_um,
-        true_residual_um: true_residual,
-        nominal_voltages_v: fa.nominal_voltages_v,
-        d_um: fa.d_um,
-        workspace_um: std::array::from_fn(|k| fa.workspace[k].vector_um),
-        true_workspace_um: rig.true_fam_vectors(),
-        message: fa.hint.as_ref().map(|h| h.message.as_str()),
-        refinements: fa.refinements,
-        sweeps: fa.sweeps,
-        seconds: fa_s,
+        let sw = allfocus::hand::grab_sweep(&mut rig, FineAdjustOptions::default().wide)?;
+        let [_, lower] = sensor.both_tips(&sw).context("locating the tips")?;
+        (None, lower.tip_um, fam::REST_VOLTS)
+    } else {
+        let (fine, fa) = fine_adjustment(&mut rig, &mut sensor, &progress)?;
+        (Some(fine), fa.initial_lower_um, fam::clear_volts(&fa))
     };
-
     let mut cal: Option<(CalibrationReport, f64)> = None;
     if !args.no_calibration {
         let t1 = Instant::now();
@@ -175,7 +160,7 @@ fn run_with<S: TipSensor>(args: SetupArgs, mut rig: SimRig, mut sensor: S, senso
             samples: args.samples,
             instructions: args.instructions,
             closed_loop: !args.open_loop,
-            clear_fam_volts: Some(fam::clear_volts(&fa)),
+            clear_fam_volts: Some(clear),
             seed: args.seed,
             ..CalibrationOptions::default()
         };
@@ -183,7 +168,7 @@ fn run_with<S: TipSensor>(args: SetupArgs, mut rig: SimRig, mut sensor: S, senso
             &mut rig,
             &mut sensor,
             Needle::Lower,
-            fa.initial_lower_um,
+            lower_guess,
             &opts,
             &mut |m| progress("calibration", m),
         )
@@ -248,15 +233,12 @@ fn run_with<S: TipSensor>(args: SetupArgs, mut rig: SimRig, mut sensor: S, senso
     let text = serde_json::to_vec_pretty(&root)?;
     staged.push(allfocus::io::stage(&spath, |w| {
         w.write_all(&text).map_err(|e| allfocus::Error::Io {
-                path: spath.clone(),
-                source: e,
-            })
+            path: spath.clone(),
+            source: e,
+        })
     })?);
     for s in staged {
         s.commit()?;
-    }
-    if let Some(h) = &fa.hint {
-        say!("fine adjustment not possible: {}", h.message);
     }
     if let Some((rep, _)) = &cal {
         say!(
@@ -275,6 +257,65 @@ fn run_with<S: TipSensor>(args: SetupArgs, mut rig: SimRig, mut sensor: S, senso
         rig.render_s
     );
     Ok(())
+}
+
+fn fine_adjustment<S: TipSensor>(
+    rig: &mut SimRig,
+    sensor: &mut S,
+    progress: &dyn Fn(&str, &str),
+) -> Result<(FineJson, fam::FineAdjustment)> {
+    let t0 = Instant::now();
+    let fa = fam::fine_adjust(rig, sensor, &FineAdjustOptions::default(), &mut |m| {
+        progress("fine adjustment", m)
+    })
+    .context("fine adjustment")?;
+    let fa_s = t0.elapsed().as_secs_f64();
+    let truth = rig.ground_truth().unwrap_or_default();
+    let tip = |n: &str| {
+        truth
+            .iter()
+            .find(|t| t.name == n)
+            .map(|t| t.tip_um)
+            .unwrap_or([f64::NAN; 3])
+    };
+    let (tu, tl) = (tip("upper"), tip("lower"));
+    let true_residual = [tl[0] - tu[0], tl[1] - tu[1], tl[2] - tu[2]];
+    if fa.feasible {
+        progress(
+            "fine adjustment",
+            &format!(
+                "done: measured residual ({:.2}, {:.2}, {:.2}) µm, true ({:.2}, {:.2}, {:.2}) µm",
+                fa.residual_um[0],
+                fa.residual_um[1],
+                fa.residual_um[2],
+                true_residual[0],
+                true_residual[1],
+                true_residual[2]
+            ),
+        );
+    }
+    if let Some(h) = &fa.hint {
+        progress("fine adjustment", &format!("not possible: {}", h.message));
+    }
+    let fine = FineJson {
+        feasible: fa.feasible,
+        alpha: fa.alpha,
+        beta: fa.beta,
+        gamma: fa.gamma,
+        voltages_v: fa.voltages_v,
+        residual_um: fa.residual_um,
+        true_residual_um: true_residual,
+        nominal_voltages_v: fa.nominal_voltages_v,
+        d_um: fa.d_um,
+        workspace_um: std::array::from_fn(|k| fa.workspace[k].vector_um),
+        true_workspace_um: rig.true_fam_vectors(),
+        message: fa.hint.as_ref().map(|h| h.message.clone()),
+        refinements: fa.refinements,
+        sweeps: fa.sweeps,
+        seconds: fa_s,
+    };
+
+    Ok((fine, fa))
 }
 
 /// Registers a system sans-serif font for plot labels once; `false` when
@@ -313,7 +354,8 @@ fn plot_png(
     let text = font_ready();
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        root.fill(&WHITE)
+            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
         let root = if text {
             root.titled(title, ("sans-serif", 22))
                 .map_err(|e| anyhow::anyhow!("plot: {e}"))?
@@ -323,7 +365,9 @@ fn plot_png(
         let panels = root.split_evenly((3, 1));
         for (axis, area) in panels.iter().enumerate() {
             let vals = a.1.iter().chain(b.1).map(|p| p[axis]);
-            let (lo, hi) = vals.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+            let (lo, hi) = vals.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+                (l.min(v), h.max(v))
+            });
             let pad = ((hi - lo) * 0.1).max(0.5);
             let n = a.1.len().max(b.1.len()).max(1);
             let mut chart = ChartBuilder::on(area);
@@ -342,21 +386,25 @@ fn plot_png(
                 mesh.disable_x_mesh().disable_y_mesh();
             }
             mesh.draw().map_err(|e| anyhow::anyhow!("plot: {e}"))?;
-            let sa = chart
-                .draw_series(a.1.iter().enumerate().map(|(i, p)| {
-                    Cross::new((i as f64 + 1.0, p[axis]), 5, RED.stroke_width(2))
-                }))
-                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+            let sa =
+                chart
+                    .draw_series(a.1.iter().enumerate().map(|(i, p)| {
+                        Cross::new((i as f64 + 1.0, p[axis]), 5, RED.stroke_width(2))
+                    }))
+                    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
             if text {
-                sa.label(a.0).legend(|(x, y)| Cross::new((x, y), 5, RED.stroke_width(2)));
+                sa.label(a.0)
+                    .legend(|(x, y)| Cross::new((x, y), 5, RED.stroke_width(2)));
             }
-            let sb = chart
-                .draw_series(b.1.iter().enumerate().map(|(i, p)| {
-                    Circle::new((i as f64 + 1.0, p[axis]), 4, BLUE.stroke_width(2))
-                }))
-                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+            let sb =
+                chart
+                    .draw_series(b.1.iter().enumerate().map(|(i, p)| {
+                        Circle::new((i as f64 + 1.0, p[axis]), 4, BLUE.stroke_width(2))
+                    }))
+                    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
             if text {
-                sb.label(b.0).legend(|(x, y)| Circle::new((x, y), 4, BLUE.stroke_width(2)));
+                sb.label(b.0)
+                    .legend(|(x, y)| Circle::new((x, y), 4, BLUE.stroke_width(2)));
                 chart
                     .configure_series_labels()
                     .border_style(BLACK)

@@ -53,8 +53,13 @@ pub fn fit_jacobian(samples: &[([f64; 3], [f64; 3])]) -> Result<JacobianFit> {
             "Jacobian fit needs at least 4 samples (12 unknowns, 3 per sample), got {n}"
         )));
     }
-    if !samples.iter().all(|(p, x)| p.iter().chain(x).all(|v| v.is_finite())) {
-        return Err(Error::InvalidParameter("Jacobian fit: a sample is not finite".into()));
+    if !samples
+        .iter()
+        .all(|(p, x)| p.iter().chain(x).all(|v| v.is_finite()))
+    {
+        return Err(Error::InvalidParameter(
+            "Jacobian fit: a sample is not finite".into(),
+        ));
     }
     // Centre and scale the displacements so the rank test is scale-free.
     let mut a = DMatrix::<f64>::zeros(n, 4);
@@ -73,7 +78,7 @@ pub fn fit_jacobian(samples: &[([f64; 3], [f64; 3])]) -> Result<JacobianFit> {
         v
     };
     let (smax, smin) = (sv[0], sv[sv.len() - 1]);
-    if !(smax > 0.0) || smin < MIN_SAMPLE_RCOND * smax {
+    if smax.is_nan() || smax <= 0.0 || smin < MIN_SAMPLE_RCOND * smax {
         return Err(Error::InvalidParameter(format!(
             "calibration samples are rank-deficient (singular values {smin:.3e}..{smax:.3e}): \
              the piezo displacements must span all three channels; sample more varied voltages"
@@ -130,7 +135,9 @@ impl Calibration {
     /// [`Error::InvalidParameter`] that says which channel and by how much.
     pub fn command(&self, delta_um: [f64; 3]) -> Result<PiezoCommand> {
         if !delta_um.iter().all(|v| v.is_finite()) {
-            return Err(Error::InvalidParameter(format!("tip displacement {delta_um:?} is not finite")));
+            return Err(Error::InvalidParameter(format!(
+                "tip displacement {delta_um:?} is not finite"
+            )));
         }
         let j = Matrix3::from_fn(|r, c| self.jacobian[r][c]);
         let dp = j
@@ -296,14 +303,21 @@ pub fn calibrate<S: TipSensor>(
     }
     let [vlo, vhi] = opts.volts_range;
     if !(vlo.is_finite() && vhi.is_finite() && 0.0 <= vlo && vlo < vhi && vhi <= MAX_VOLTS) {
-        return Err(Error::InvalidParameter(format!("calibration voltage range {:?}", opts.volts_range)));
+        return Err(Error::InvalidParameter(format!(
+            "calibration voltage range {:?}",
+            opts.volts_range
+        )));
     }
     if !tip_guess_um.iter().all(|v| v.is_finite()) {
-        return Err(Error::InvalidParameter(format!("tip guess {tip_guess_um:?}")));
+        return Err(Error::InvalidParameter(format!(
+            "tip guess {tip_guess_um:?}"
+        )));
     }
     let mut sweeps = 0usize;
     let spec = |z: f64| SweepSpec::centred(z, opts.swing_um, opts.frame);
-    let window = |rig: &mut dyn Rig, at: [f64; 3]| grab_window(rig, spec(at[2]), [at[0], at[1]], opts.roi_px);
+    let window = |rig: &mut dyn Rig, at: [f64; 3]| {
+        grab_window(rig, spec(at[2]), [at[0], at[1]], opts.roi_px)
+    };
     let reads = opts.servo.reads;
 
     // 1. The other needle out of the image.
@@ -364,8 +378,8 @@ pub fn calibrate<S: TipSensor>(
         let volts: [f64; 3] = std::array::from_fn(|_| rng.range(vlo, vhi));
         let m = rig.module(needle);
         let mut p = [0.0; 3];
-        for ch in 0..3 {
-            m.apply(ch, volts[ch])?;
+        for (ch, v) in volts.iter().enumerate() {
+            m.apply(ch, *v)?;
         }
         for (ch, pc) in p.iter_mut().enumerate() {
             *pc = read_gauge(rig.module(needle), ch, reads)?;
@@ -400,7 +414,10 @@ pub fn calibrate<S: TipSensor>(
     }
 
     // 4. Fit.
-    let pairs: Vec<([f64; 3], [f64; 3])> = samples.iter().map(|s| (s.displacement_um, s.tip_um)).collect();
+    let pairs: Vec<([f64; 3], [f64; 3])> = samples
+        .iter()
+        .map(|s| (s.displacement_um, s.tip_um))
+        .collect();
     let fit = fit_jacobian(&pairs)?;
     let calibration = Calibration {
         needle,
@@ -409,7 +426,10 @@ pub fn calibrate<S: TipSensor>(
         rest_displacement_um: rest,
         limits_um: limits,
     };
-    let reprojected: Vec<[f64; 3]> = samples.iter().map(|s| calibration.predict(s.displacement_um)).collect();
+    let reprojected: Vec<[f64; 3]> = samples
+        .iter()
+        .map(|s| calibration.predict(s.displacement_um))
+        .collect();
     let re: Vec<f64> = samples
         .iter()
         .zip(&reprojected)
@@ -436,7 +456,13 @@ pub fn calibrate<S: TipSensor>(
         for ch in 0..3 {
             if opts.closed_loop {
                 let [lo, hi] = limits[ch];
-                volts[ch] = servo(rig.module(needle), ch, cmd.displacement_um[ch], (hi - lo) / MAX_VOLTS, &opts.servo)?;
+                volts[ch] = servo(
+                    rig.module(needle),
+                    ch,
+                    cmd.displacement_um[ch],
+                    (hi - lo) / MAX_VOLTS,
+                    &opts.servo,
+                )?;
             } else {
                 rig.module(needle).apply(ch, cmd.volts[ch])?;
             }
@@ -451,7 +477,10 @@ pub fn calibrate<S: TipSensor>(
             volts,
         });
     }
-    let ie: Vec<f64> = instructions.iter().map(|i| norm(sub(i.actual_um, i.command_um))).collect();
+    let ie: Vec<f64> = instructions
+        .iter()
+        .map(|i| norm(sub(i.actual_um, i.command_um)))
+        .collect();
     let instruction = ErrorStats::of(&ie);
     progress(&format!(
         "instruction error {:.2} ± {:.2} µm over {} moves",

@@ -35,8 +35,8 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::sensor::TipSensor;
 use super::{
-    add, grab_sweep, grab_window, norm, read_gauge, scale, servo, sub, Rig, ServoOptions, Sweep, SweepSpec,
-    MAX_VOLTS,
+    add, grab_sweep, grab_window, norm, read_gauge, scale, servo, sub, Rig, ServoOptions, Sweep,
+    SweepSpec, MAX_VOLTS,
 };
 use crate::error::{Error, Result};
 use crate::locate::Tip;
@@ -66,7 +66,7 @@ pub fn solve_coefficients(d: [f64; 3], t: [[f64; 3]; 3]) -> Result<Coefficients>
     ]);
     let sv = m.singular_values();
     let (smax, smin) = (sv.max(), sv.min());
-    if !(smax > 0.0) || smin < MIN_RCOND * smax {
+    if smax.is_nan() || smax <= 0.0 || smin < MIN_RCOND * smax {
         return Err(Error::InvalidParameter(format!(
             "FAM workspace vectors are degenerate (coplanar or zero): singular values {:.3e}..{:.3e} µm, \
              Eq. (2) has no unique solution",
@@ -141,7 +141,10 @@ pub fn realign_hint(d: [f64; 3], t: [[f64; 3]; 3], c: Coefficients, margin: f64)
         let m = margin * (hi - lo);
         c[k].clamp(lo + m, hi - m)
     });
-    let reach = add(scale(t[0], cc[0]), add(scale(t[1], -cc[1]), scale(t[2], -cc[2])));
+    let reach = add(
+        scale(t[0], cc[0]),
+        add(scale(t[1], -cc[1]), scale(t[2], -cc[2])),
+    );
     let mv = sub(d, reach);
     let axes = ["x", "y", "z"];
     let parts: Vec<String> = (0..3)
@@ -272,7 +275,11 @@ fn slope(track: &[(f64, f64, [f64; 3])]) -> [f64; 3] {
     let var: f64 = track.iter().map(|t| (t.1 - gm).powi(2)).sum();
     std::array::from_fn(|i| {
         let xm = track.iter().map(|t| t.2[i]).sum::<f64>() / n;
-        track.iter().map(|t| (t.1 - gm) * (t.2[i] - xm)).sum::<f64>() / var
+        track
+            .iter()
+            .map(|t| (t.1 - gm) * (t.2[i] - xm))
+            .sum::<f64>()
+            / var
     })
 }
 
@@ -281,6 +288,24 @@ fn in_view(tip: &Tip, sweep: &Sweep, margin_px: f64) -> bool {
     let x = tip.tip_px[0] - sweep.origin_px[0] as f64;
     let y = tip.tip_px[1] - sweep.origin_px[1] as f64;
     x >= margin_px && y >= margin_px && x <= w - 1.0 - margin_px && y <= h - 1.0 - margin_px
+}
+
+fn grab(count: &mut usize, rig: &mut dyn Rig, spec: SweepSpec) -> Result<Sweep> {
+    *count += 1;
+    grab_sweep(rig, spec)
+}
+
+/// A narrow sweep through the camera's ROI around `at`.
+fn grab_at(
+    count: &mut usize,
+    opts: &FineAdjustOptions,
+    rig: &mut dyn Rig,
+    z: f64,
+    at: [f64; 3],
+) -> Result<Sweep> {
+    *count += 1;
+    let spec = SweepSpec::centred(z, opts.narrow_swing_um, opts.narrow_frame);
+    grab_window(rig, spec, [at[0], at[1]], opts.roi_px)
 }
 
 /// Paper A §IV.D: the automated fine adjustment, from the rig as the
@@ -309,19 +334,11 @@ pub fn fine_adjust<S: TipSensor>(
 ) -> Result<FineAdjustment> {
     opts.wide.validate()?;
     if opts.workspace_steps < 2 {
-        return Err(Error::InvalidParameter("fine adjustment: workspace_steps must be ≥ 2".into()));
+        return Err(Error::InvalidParameter(
+            "fine adjustment: workspace_steps must be ≥ 2".into(),
+        ));
     }
     let mut sweeps = 0usize;
-    let mut grab = |rig: &mut dyn Rig, spec: SweepSpec| {
-        sweeps += 1;
-        grab_sweep(rig, spec)
-    };
-    let mut windows = 0usize;
-    let mut grab_at = |rig: &mut dyn Rig, z: f64, xy: [f64; 3]| {
-        windows += 1;
-        let spec = SweepSpec::centred(z, opts.narrow_swing_um, opts.narrow_frame);
-        grab_window(rig, spec, [xy[0], xy[1]], opts.roi_px)
-    };
     for (ch, v) in REST_VOLTS.iter().enumerate() {
         rig.fam().apply(ch, *v)?;
     }
@@ -334,11 +351,16 @@ pub fn fine_adjust<S: TipSensor>(
         g
     };
     progress("locating both tips (wide sweep)");
-    let background = grab(rig, opts.wide)?;
+    let background = grab(&mut sweeps, rig, opts.wide)?;
     let [upper0, lower0] = sensor.both_tips(&background)?;
     progress(&format!(
         "upper tip ({:.1}, {:.1}, {:.1}) µm, lower tip ({:.1}, {:.1}, {:.1}) µm",
-        upper0.tip_um[0], upper0.tip_um[1], upper0.tip_um[2], lower0.tip_um[0], lower0.tip_um[1], lower0.tip_um[2]
+        upper0.tip_um[0],
+        upper0.tip_um[1],
+        upper0.tip_um[2],
+        lower0.tip_um[0],
+        lower0.tip_um[1],
+        lower0.tip_um[2]
     ));
 
     // 2. Workspaces.
@@ -347,7 +369,7 @@ pub fn fine_adjust<S: TipSensor>(
         ..opts.wide
     };
     let mut workspace: Vec<Workspace> = Vec::new();
-    for ch in 0..3 {
+    for (ch, &rest_v) in REST_VOLTS.iter().enumerate() {
         let mut track = vec![];
         let mut lost = 0;
         let mut g_range = [0.0; 2];
@@ -369,14 +391,14 @@ pub fn fine_adjust<S: TipSensor>(
             if s == steps {
                 g_range[1] = g;
             }
-            let sw = grab(rig, track_spec)?;
+            let sw = grab(&mut sweeps, rig, track_spec)?;
             match sensor.moving_tip(&sw, &background) {
                 Ok(t) if in_view(&t, &sw, opts.border_margin_px) => track.push((v, g, t.tip_um)),
                 Ok(_) | Err(Error::NotFound(_)) => lost += 1,
                 Err(e) => return Err(e),
             }
         }
-        rig.fam().apply(ch, REST_VOLTS[ch])?;
+        rig.fam().apply(ch, rest_v)?;
         let stroke = g_range[1] - g_range[0];
         if stroke.abs() < 0.01 * opts.wide.swing_um.max(1.0) || stroke.abs() < 1.0 {
             return Err(Error::Device(format!(
@@ -438,7 +460,10 @@ pub fn fine_adjust<S: TipSensor>(
     }
     let mut upper_rest = upper0.tip_um;
     for k in 0..3 {
-        upper_rest = add(upper_rest, scale(workspace[k].per_gauge_um, g_rest[k] - g_init[k]));
+        upper_rest = add(
+            upper_rest,
+            scale(workspace[k].per_gauge_um, g_rest[k] - g_init[k]),
+        );
     }
     let d = sub(lower0.tip_um, upper_rest);
     let c = solve_coefficients(d, tv)?;
@@ -469,15 +494,13 @@ pub fn fine_adjust<S: TipSensor>(
         let hint = realign_hint(d, tv, c, 0.05);
         progress(&hint.message);
         out.hint = Some(hint);
-        drop(grab);
-        drop(grab_at);
-        out.sweeps = sweeps + windows;
+        out.sweeps = sweeps;
         return Ok(out);
     }
 
     // 5. Apply, measure, refine.
     let template = sensor.capture("upper", &background, &upper0)?;
-    let rest_sweep = grab_at(rig, upper_rest[2], upper_rest)?;
+    let rest_sweep = grab_at(&mut sweeps, opts, rig, upper_rest[2], upper_rest)?;
     let upper_rest_t = sensor.template_tip(&template, &rest_sweep)?.tip_um;
     let mut coeffs = c;
     let mut volts = nominal;
@@ -489,9 +512,15 @@ pub fn fine_adjust<S: TipSensor>(
             g_rest[2] - coeffs[2] * strokes[2],
         ];
         for ch in 0..3 {
-            volts[ch] = servo(rig.fam(), ch, targets[ch], strokes[ch] / MAX_VOLTS, &opts.servo)?;
+            volts[ch] = servo(
+                rig.fam(),
+                ch,
+                targets[ch],
+                strokes[ch] / MAX_VOLTS,
+                &opts.servo,
+            )?;
         }
-        let sw = grab_at(rig, lower0.tip_um[2], lower0.tip_um)?;
+        let sw = grab_at(&mut sweeps, opts, rig, lower0.tip_um[2], lower0.tip_um)?;
         let now = sensor.template_tip(&template, &sw)?.tip_um;
         let upper_now = add(upper_rest, sub(now, upper_rest_t));
         residual = sub(lower0.tip_um, upper_now);
@@ -500,7 +529,9 @@ pub fn fine_adjust<S: TipSensor>(
             volts[0], volts[1], volts[2], residual[0], residual[1], residual[2]
         ));
         out.refinements = it;
-        if it == opts.refine_iterations || residual.iter().all(|r| r.abs() <= opts.refine_tolerance_um) {
+        if it == opts.refine_iterations
+            || residual.iter().all(|r| r.abs() <= opts.refine_tolerance_um)
+        {
             break;
         }
         let dc = solve_coefficients(residual, tv)?;
@@ -510,14 +541,12 @@ pub fn fine_adjust<S: TipSensor>(
         }
         coeffs = next;
     }
-    drop(grab);
-    drop(grab_at);
     out.alpha = coeffs[0];
     out.beta = coeffs[1];
     out.gamma = coeffs[2];
     out.voltages_v = volts;
     out.residual_um = residual;
-    out.sweeps = sweeps + windows;
+    out.sweeps = sweeps;
     Ok(out)
 }
 

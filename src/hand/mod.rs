@@ -125,7 +125,14 @@ pub struct Roi {
 impl Roi {
     /// A `side`×`side` window centred on `(x_um, y_um)`, kept inside a
     /// `full_w`×`full_h` sensor.
-    pub fn around(x_um: f64, y_um: f64, um_per_px: f64, side: u32, full_w: u32, full_h: u32) -> Roi {
+    pub fn around(
+        x_um: f64,
+        y_um: f64,
+        um_per_px: f64,
+        side: u32,
+        full_w: u32,
+        full_h: u32,
+    ) -> Roi {
         let (w, h) = (side.min(full_w), side.min(full_h));
         let place = |c_um: f64, size: u32, full: u32| {
             let c = (c_um / um_per_px).round() as i64 - size as i64 / 2;
@@ -291,7 +298,8 @@ pub fn grab_sweep(rig: &mut dyn Rig, spec: SweepSpec) -> Result<Sweep> {
         })
         .collect::<Result<_>>()?;
     let f0 = &frames[0];
-    let cfg = StackConfig::new(f0.width(), f0.height(), f0.format(), n).with_swing(spec.swing_um as f32);
+    let cfg =
+        StackConfig::new(f0.width(), f0.height(), f0.format(), n).with_swing(spec.swing_um as f32);
     let mut stacker = Stacker::new(cfg, Backend::Cpu)?;
     for (k, f) in frames.iter().enumerate() {
         stacker.push(f, k)?;
@@ -310,7 +318,12 @@ pub fn grab_sweep(rig: &mut dyn Rig, spec: SweepSpec) -> Result<Sweep> {
 /// [`grab_sweep`] through a `side`×`side` region of interest centred on
 /// `centre_um` (x, y); `side = 0` reads the full sensor. The camera goes
 /// back to the full sensor afterwards.
-pub fn grab_window(rig: &mut dyn Rig, spec: SweepSpec, centre_um: [f64; 2], side: u32) -> Result<Sweep> {
+pub fn grab_window(
+    rig: &mut dyn Rig,
+    spec: SweepSpec,
+    centre_um: [f64; 2],
+    side: u32,
+) -> Result<Sweep> {
     if side == 0 {
         rig.camera().set_roi(None)?;
         return grab_sweep(rig, spec);

@@ -52,15 +52,24 @@ impl TipSensor for LocateSensor {
     type Template = TipTemplate;
 
     fn both_tips(&mut self, sweep: &Sweep) -> Result<[Tip; 2]> {
-        let tips =
-            silhouette::locate_needles(&sweep.aif, &sweep.frames, &sweep.geometry(), &self.silhouette)?;
+        let tips = silhouette::locate_needles(
+            &sweep.aif,
+            &sweep.frames,
+            &sweep.geometry(),
+            &self.silhouette,
+        )?;
         let find = |name: &str| {
             tips.iter()
                 .find(|t| t.name == name)
                 .cloned()
-                .ok_or_else(|| Error::NotFound(format!("silhouette method: no {name} needle tip in view")))
+                .ok_or_else(|| {
+                    Error::NotFound(format!("silhouette method: no {name} needle tip in view"))
+                })
         };
-        Ok([to_world(find("upper")?, sweep), to_world(find("lower")?, sweep)])
+        Ok([
+            to_world(find("upper")?, sweep),
+            to_world(find("lower")?, sweep),
+        ])
     }
 
     fn moving_tip(&mut self, sweep: &Sweep, background: &Sweep) -> Result<Tip> {
@@ -76,12 +85,15 @@ impl TipSensor for LocateSensor {
 
     fn capture(&mut self, name: &str, sweep: &Sweep, tip: &Tip) -> Result<TipTemplate> {
         let o = sweep.origin_um();
-        let px = sweep.geometry().um_to_px([tip.tip_um[0] - o[0], tip.tip_um[1] - o[1]]);
+        let px = sweep
+            .geometry()
+            .um_to_px([tip.tip_um[0] - o[0], tip.tip_um[1] - o[1]]);
         TipTemplate::capture(name, &sweep.aif, px, &self.template)
     }
 
     fn template_tip(&mut self, t: &TipTemplate, sweep: &Sweep) -> Result<Tip> {
-        let tip = template::locate_with_template(t, &sweep.frames, &sweep.geometry(), &self.template)?;
+        let tip =
+            template::locate_with_template(t, &sweep.frames, &sweep.geometry(), &self.template)?;
         Ok(to_world(tip, sweep))
     }
 }
@@ -144,7 +156,10 @@ impl TruthSensor {
         Ok(Tip {
             name: name.to_string(),
             tip_um,
-            tip_px: [tip_um[0] / sweep.um_per_px - 0.5, tip_um[1] / sweep.um_per_px - 0.5],
+            tip_px: [
+                tip_um[0] / sweep.um_per_px - 0.5,
+                tip_um[1] / sweep.um_per_px - 0.5,
+            ],
             inclination_deg: None,
             method,
             confidence: 1.0,

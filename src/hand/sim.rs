@@ -166,10 +166,9 @@ impl PiezoBank for SimPiezos {
         Ok(())
     }
     fn volts(&self, ch: usize) -> Result<f64> {
-        self.piezos
-            .get(ch)
-            .map(|p| p.volts)
-            .ok_or_else(|| Error::InvalidParameter(format!("piezo channel {ch} does not exist (0..3)")))
+        self.piezos.get(ch).map(|p| p.volts).ok_or_else(|| {
+            Error::InvalidParameter(format!("piezo channel {ch} does not exist (0..3)"))
+        })
     }
     fn displacement_um(&mut self, ch: usize) -> Result<f64> {
         let p = self.piezos.get(ch).ok_or_else(|| {
@@ -202,7 +201,8 @@ impl SimModule {
         std::array::from_fn(|i| {
             (0..3)
                 .map(|j| {
-                    self.jacobian[i][j] * d[j] + eps * self.nonlinear[i][j] * d[j] * d[j] / half_stroke
+                    self.jacobian[i][j] * d[j]
+                        + eps * self.nonlinear[i][j] * d[j] * d[j] / half_stroke
                 })
                 .sum()
         })
@@ -248,7 +248,10 @@ pub const STAGE_TRAVEL_UM: f64 = 10_000.0;
 
 impl Stage for SimStage {
     fn move_to(&mut self, xyz: [f64; 3]) -> Result<()> {
-        if xyz.iter().all(|v| v.is_finite() && v.abs() <= STAGE_TRAVEL_UM) {
+        if xyz
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= STAGE_TRAVEL_UM)
+        {
             self.pos = xyz;
             Ok(())
         } else {
@@ -297,7 +300,9 @@ impl SimRig {
             && p.fam_tilt_deg.is_finite()
             && (0.0..60.0).contains(&p.fam_tilt_deg);
         if !ok {
-            return Err(Error::InvalidParameter(format!("simulated rig: bad parameters {params:?}")));
+            return Err(Error::InvalidParameter(format!(
+                "simulated rig: bad parameters {params:?}"
+            )));
         }
         let cfg = SimConfig {
             width: p.width,
@@ -323,7 +328,9 @@ impl SimRig {
         let mut rng = Rng::stream(p.seed, &[0x4A4D]);
         let piezos = |stroke: [f64; 3], tag: u64, stuck: Option<usize>| {
             let mut bank = SimPiezos {
-                piezos: std::array::from_fn(|i| SimPiezo::new(stroke[i], p.hysteresis, p.gauge_noise_um)),
+                piezos: std::array::from_fn(|i| {
+                    SimPiezo::new(stroke[i], p.hysteresis, p.gauge_noise_um)
+                }),
                 rng: Rng::stream(p.seed, &[0x6A06E, tag]),
             };
             if let Some(ch) = stuck {
@@ -350,11 +357,13 @@ impl SimRig {
             for ch in 0..3 {
                 piezos.apply(ch, 75.0)?;
             }
-            let gains = [rng.range(1.5, 2.5), rng.range(1.5, 2.5), rng.range(0.8, 1.2)];
+            let gains = [
+                rng.range(1.5, 2.5),
+                rng.range(1.5, 2.5),
+                rng.range(0.8, 1.2),
+            ];
             let jacobian = std::array::from_fn(|i| {
-                std::array::from_fn(|j| {
-                    gains[i] * if i == j { 1.0 } else { rng.range(-0.3, 0.3) }
-                })
+                std::array::from_fn(|j| gains[i] * if i == j { 1.0 } else { rng.range(-0.3, 0.3) })
             });
             let nonlinear =
                 std::array::from_fn(|i| std::array::from_fn(|_| gains[i] * rng.range(-1.0, 1.0)));
@@ -410,7 +419,9 @@ impl SimRig {
     fn current_tips(&self) -> [[f64; 3]; 2] {
         let b = self.params.mount_play_um;
         let m = self.mounts();
-        std::array::from_fn(|n| std::array::from_fn(|i| self.tips[n][i].clamp(m[n][i] - b, m[n][i] + b)))
+        std::array::from_fn(|n| {
+            std::array::from_fn(|i| self.tips[n][i].clamp(m[n][i] - b, m[n][i] + b))
+        })
     }
 
     /// Applies the play: the tips move to where the mounts pushed them.
@@ -521,9 +532,11 @@ impl Camera for SimRig {
         let k = self.cursor % n;
         self.cursor += 1;
         self.focus_z = spec.plane_z(k);
-        let frame = self.cache.as_ref().map(|c| c.1[k].clone()).ok_or_else(|| {
-            Error::Device("simulated camera: no frames rendered".into())
-        })?;
+        let frame = self
+            .cache
+            .as_ref()
+            .map(|c| c.1[k].clone())
+            .ok_or_else(|| Error::Device("simulated camera: no frames rendered".into()))?;
         Ok(Grab {
             frame,
             z_um: self.focus_z,
