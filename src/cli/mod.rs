@@ -17,8 +17,10 @@ pub mod eval;
 pub mod info;
 pub mod live;
 pub mod setup;
+pub mod locate;
 pub mod simulate;
 pub mod stack;
+pub mod track;
 
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
