@@ -44,6 +44,9 @@ pub struct SetupArgs {
     /// instead of the strain-gauge loop.
     #[arg(long)]
     pub open_loop: bool,
+    /// FRAME of the calibration sweeps (SWING 60 µm): 2 gives 1 µm planes.
+    #[arg(long, default_value_t = 2)]
+    pub calibration_frame: u32,
     /// Use the ground-truth test double instead of the locate-based sensor.
     #[arg(long)]
     pub truth_sensor: bool,
@@ -160,6 +163,7 @@ fn run_with<S: TipSensor>(
             samples: args.samples,
             instructions: args.instructions,
             closed_loop: !args.open_loop,
+            frame: args.calibration_frame,
             clear_fam_volts: Some(clear),
             seed: args.seed,
             ..CalibrationOptions::default()

@@ -197,6 +197,9 @@ pub struct CalibrationOptions {
     /// Side of the camera's region of interest around the tip, pixels (0:
     /// the full sensor); it follows the tip.
     pub roi_px: u32,
+    /// Sweeps per measured tip position, averaged (the template locator's
+    /// error is mostly per sweep: camera noise).
+    pub repeats: usize,
     /// Sample voltages are drawn uniformly in [lo, hi] V.
     pub volts_range: [f64; 2],
     /// Commanded moves are drawn with displacements within this fraction of
@@ -222,6 +225,7 @@ impl Default for CalibrationOptions {
             swing_um: 60.0,
             frame: 2,
             roi_px: 160,
+            repeats: 2,
             volts_range: [0.0, 150.0],
             instruction_span: 0.7,
             closed_loop: true,
@@ -270,6 +274,26 @@ pub struct CalibrationReport {
     pub instruction_error_um: ErrorStats,
     pub singular_values: Vec<f64>,
     pub sweeps: usize,
+}
+
+/// The mean tip over `repeats` sweeps around `at`.
+fn measure<S: TipSensor>(
+    rig: &mut dyn Rig,
+    sensor: &mut S,
+    template: &S::Template,
+    spec: SweepSpec,
+    at: [f64; 3],
+    opts: &CalibrationOptions,
+    sweeps: &mut usize,
+) -> Result<[f64; 3]> {
+    let n = opts.repeats.max(1);
+    let mut sum = [0.0; 3];
+    for _ in 0..n {
+        let sw = grab_window(rig, spec, [at[0], at[1]], opts.roi_px)?;
+        *sweeps += 1;
+        sum = add(sum, sensor.template_tip(template, &sw)?.tip_um);
+    }
+    Ok(std::array::from_fn(|i| sum[i] / n as f64))
 }
 
 /// Paper A §V: calibrates the module of `needle`, whose tip is near
@@ -384,15 +408,21 @@ pub fn calibrate<S: TipSensor>(
         for (ch, pc) in p.iter_mut().enumerate() {
             *pc = read_gauge(rig.module(needle), ch, reads)?;
         }
-        let sw = window(rig, track)?;
-        sweeps += 1;
-        match sensor.template_tip(&template, &sw) {
+        match measure(
+            rig,
+            sensor,
+            &template,
+            spec(track[2]),
+            track,
+            opts,
+            &mut sweeps,
+        ) {
             Ok(t) => {
-                track = t.tip_um;
+                track = t;
                 samples.push(Sample {
                     volts,
                     displacement_um: p,
-                    tip_um: t.tip_um,
+                    tip_um: t,
                 });
             }
             Err(Error::NotFound(m)) => {
@@ -467,13 +497,19 @@ pub fn calibrate<S: TipSensor>(
                 rig.module(needle).apply(ch, cmd.volts[ch])?;
             }
         }
-        let sw = window(rig, track)?;
-        sweeps += 1;
-        let t = sensor.template_tip(&template, &sw)?;
-        track = t.tip_um;
+        let t = measure(
+            rig,
+            sensor,
+            &template,
+            spec(track[2]),
+            track,
+            opts,
+            &mut sweeps,
+        )?;
+        track = t;
         instructions.push(Instruction {
             command_um: add(x_rest, delta),
-            actual_um: t.tip_um,
+            actual_um: t,
             volts,
         });
     }

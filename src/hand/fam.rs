@@ -216,7 +216,7 @@ impl Default for FineAdjustOptions {
             narrow_frame: 2,
             track_frame: 4,
             roi_px: 192,
-            workspace_steps: 3,
+            workspace_steps: 6,
             border_margin_px: 8.0,
             refine_iterations: 1,
             refine_tolerance_um: 1.0,
@@ -236,7 +236,8 @@ pub struct Workspace {
     pub gauge_range_um: [f64; 2],
     /// (volts, gauge µm, tip µm) of every step where the tip was found.
     pub track: Vec<(f64, f64, [f64; 3])>,
-    /// Steps where the tip was out of view.
+    /// Steps where the tip was out of view, or off the line of the others
+    /// by more than [`TRACK_OUTLIER_UM`] (dropped).
     pub lost: usize,
 }
 
@@ -266,6 +267,46 @@ pub struct FineAdjustment {
     pub refinements: usize,
     /// Sweeps grabbed.
     pub sweeps: usize,
+}
+
+/// A tip further than this from the line fit of a workspace track is an
+/// outlier (the moving needle crossing the other one), µm.
+pub const TRACK_OUTLIER_UM: f64 = 3.0;
+
+/// Line fit of tip position on gauge displacement, robust: the worst point
+/// is dropped while it lies more than [`TRACK_OUTLIER_UM`] off the line and
+/// more than 3 points remain. Returns the slope and the points dropped.
+fn robust_slope(track: &mut Vec<(f64, f64, [f64; 3])>) -> ([f64; 3], usize) {
+    let mut dropped = 0;
+    loop {
+        let (per, icpt) = line_fit(track);
+        if track.len() <= 3 {
+            return (per, dropped);
+        }
+        let off = |t: &(f64, f64, [f64; 3])| {
+            let p: [f64; 3] = std::array::from_fn(|i| icpt[i] + per[i] * t.1);
+            norm(sub(p, t.2))
+        };
+        let (worst, e) = track
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (i, off(t)))
+            .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+        if e <= TRACK_OUTLIER_UM {
+            return (per, dropped);
+        }
+        track.remove(worst);
+        dropped += 1;
+    }
+}
+
+/// Least-squares line of tip on gauge: slope and intercept per axis.
+fn line_fit(track: &[(f64, f64, [f64; 3])]) -> ([f64; 3], [f64; 3]) {
+    let s = slope(track);
+    let n = track.len() as f64;
+    let gm = track.iter().map(|t| t.1).sum::<f64>() / n;
+    let icpt = std::array::from_fn(|i| track.iter().map(|t| t.2[i]).sum::<f64>() / n - s[i] * gm);
+    (s, icpt)
 }
 
 /// Line fit of tip position on gauge displacement: the slope per axis.
@@ -421,7 +462,8 @@ pub fn fine_adjust<S: TipSensor>(
                 ch + 1
             )));
         }
-        let per = slope(&track);
+        let (per, outliers) = robust_slope(&mut track);
+        lost += outliers;
         let t = scale(per, stroke);
         let moved = norm(sub(track[track.len() - 1].2, track[0].2));
         if moved < 1.0 {
@@ -431,7 +473,7 @@ pub fn fine_adjust<S: TipSensor>(
             )));
         }
         progress(&format!(
-            "t{} = ({:.1}, {:.1}, {:.1}) µm ({} steps in view, {lost} lost)",
+            "t{} = ({:.1}, {:.1}, {:.1}) µm ({} steps in view, {lost} lost or dropped)",
             ch + 1,
             t[0],
             t[1],

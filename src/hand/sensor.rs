@@ -92,8 +92,13 @@ impl TipSensor for LocateSensor {
     }
 
     fn template_tip(&mut self, t: &TipTemplate, sweep: &Sweep) -> Result<Tip> {
-        let tip =
-            template::locate_with_template(t, &sweep.frames, &sweep.geometry(), &self.template)?;
+        let tip = template::locate_with_template(
+            t,
+            &sweep.aif,
+            &sweep.frames,
+            &sweep.geometry(),
+            &self.template,
+        )?;
         Ok(to_world(tip, sweep))
     }
 }

@@ -21,7 +21,9 @@
 //!   operator per axis, applied at every observation of the rig).
 //! - **Needles**: the layout of [`crate::sim::layout`] for
 //!   [`Scene::Needles`]: roughly aligned by hand, upper 100–200 µm above
-//!   the lower.
+//!   the lower; the needles' in-image angles are set to diverge toward
+//!   their bases (upper 1.5–3° up, lower 2–10° down), so that the two silhouettes do not touch at the
+//!   image's right edge.
 //!
 //! Rendering: a sweep renders the whole stack at once through
 //! [`crate::sim::render_model`] (the needles are static during a sweep, so
@@ -311,7 +313,22 @@ impl SimRig {
             ..SimConfig::for_scene(Scene::Needles)
         };
         cfg.validate()?;
-        let model = sim::layout(&cfg);
+        let mut model = sim::layout(&cfg);
+        // The two modules hold their needles at diverging angles (bases
+        // apart toward the right edge), as a hand-aligned pair is set up so
+        // that the glass does not touch: the upper one rises toward its
+        // base (−y) by 1.5–3° (so that its shaft leaves by the right edge
+        // even with its tip near the top), the lower one falls (+y) by 2–10°.
+        for o in &mut model.objects {
+            if let Object::Glass(g) = o {
+                let a = g.direction_deg.abs();
+                match g.name.as_str() {
+                    "upper" => g.direction_deg = -(1.5 + 0.2 * a),
+                    "lower" => g.direction_deg = 2.0 + a,
+                    _ => {}
+                }
+            }
+        }
         let find = |name: &str| {
             model
                 .objects
