@@ -26,7 +26,7 @@ for s in $(seq 1 "$RIGS"); do
   jq -c --argjson s "$s" '{seed: $s} + (.fine_adjustment | {feasible, alpha, beta, gamma, residual_um, true_residual_um, message})' \
     "$OUT/fine_$s/setup.json" >> "$OUT/fine.jsonl"
 done
-jq -s -r '
+[[ "$RIGS" -gt 0 ]] && jq -s -r '
   def r: (. * 100 | round) / 100;
   (map(select(.feasible))) as $ok |
   "rigs: \(length), Eq. (3) failed: \(map(select(.feasible | not)) | length)",
@@ -36,6 +36,7 @@ jq -s -r '
   (map(select(.feasible | not))[] | "seed \(.seed): \(.message)")
 ' "$OUT/fine.jsonl" | tee "$OUT/fine_summary.txt"
 
+[[ "${TABLE_SEEDS}" -gt 0 ]] || exit 0
 echo "== calibration errors vs hysteresis and mount play =="
 printf "| hysteresis h | mount play ±µm | loop | re-projection mean ± SD µm | instruction mean ± SD µm |\n|---|---|---|---|---|\n" | tee "$OUT/calibration_table.md"
 for h in 0 0.15 0.3; do
