@@ -50,6 +50,7 @@ for h in 0 0.15 0.3; do
           || { echo "h $h b $b $loop seed $s: $(tail -1 "$d.log")"; continue; }
         jq -c '.calibration | {r: .reprojection_error_um, i: .instruction_error_um}' "$d/setup.json" >> "$OUT/cal.jsonl"
       done
+      [[ -s "$OUT/cal.jsonl" ]] || { echo "| $h | $b | $loop | (all seeds failed) | |" | tee -a "$OUT/calibration_table.md"; continue; }
       jq -s -r --arg h "$h" --arg b "$b" --arg l "$loop" '
         def r: (. * 100 | round) / 100;
         "| \($h) | \($b) | \($l) | \(map(.r.mean) | add / length | r) ± \(map(.r.sd) | add / length | r) | \(map(.i.mean) | add / length | r) ± \(map(.i.sd) | add / length | r) |"

@@ -189,21 +189,14 @@ pub struct FineAdjustOptions {
     /// 3.3 µm apart; the workspace vectors need ~1 %, the refinement
     /// corrects the rest).
     pub track_frame: u32,
-    /// Side of the camera's region of interest for the narrow sweeps at the
-    /// standoff, centred on the lower tip, pixels (0: the full sensor): small
-    /// enough that the two shafts are still apart where they leave it.
+    /// Side of the camera's region of interest for the narrow sweeps, pixels
+    /// (0: the full sensor).
     pub roi_px: u32,
     /// Voltage steps of each workspace measurement 0 → 150 V (paper A
     /// §IV.B): the upper tip is tracked at each.
     pub workspace_steps: usize,
     /// A tip closer than this to the image border is taken as lost, pixels.
     pub border_margin_px: f64,
-    /// The upper tip is first brought this far above (−y) the lower one, where
-    /// both tips are measured in one narrow sweep by the same method (so
-    /// their biases cancel, and the touching silhouettes never have to be
-    /// told apart); the last `standoff_um` are then moved through the
-    /// measured workspace vectors and the gauges, µm.
-    pub standoff_um: f64,
     /// Measure-and-correct iterations after the first adjustment.
     pub refine_iterations: usize,
     /// Refine only while some axis of the measured residual exceeds this, µm.
@@ -222,11 +215,10 @@ impl Default for FineAdjustOptions {
             narrow_swing_um: 60.0,
             narrow_frame: 2,
             track_frame: 4,
-            roi_px: 128,
+            roi_px: 192,
             workspace_steps: 6,
             border_margin_px: 8.0,
-            standoff_um: 40.0,
-            refine_iterations: 2,
+            refine_iterations: 1,
             refine_tolerance_um: 1.0,
             servo: ServoOptions::default(),
         }
@@ -261,9 +253,8 @@ pub struct FineAdjustment {
     pub voltages_v: [f64; 3],
     /// Nominal voltages of the coefficients (module docs).
     pub nominal_voltages_v: [f64; 3],
-    /// Lower tip − upper tip after the adjustment, µm: measured at the
-    /// standoff (both tips in one sweep), less the standoff that is then
-    /// closed through the gauges; `d` when nothing was applied.
+    /// Lower tip − upper tip after the adjustment, measured, µm; the
+    /// distance before it when nothing was applied.
     pub residual_um: [f64; 3],
     /// d before the adjustment (upper → lower, at the FAM's rest), µm.
     pub d_um: [f64; 3],
@@ -372,10 +363,10 @@ fn grab_at(
 ///    rest readings (hysteresis leaves them off their first values).
 /// 4. Eq. (2) solved, Eq. (3) checked; when it fails, nothing is moved and
 ///    the result carries [`RealignHint`].
-/// 5. The coefficients applied as gauge targets, aiming `standoff_um` above
-///    the lower tip in the image; both tips measured in one narrow sweep
-///    give the residual; refined `refine_iterations` times by solving
-///    Eq. (2) for it; the standoff then closed by Eq. (2) alone.
+/// 5. The coefficients applied as gauge targets; the upper tip's motion
+///    measured by template matching in narrow sweeps (before and after, so
+///    the method's bias cancels) gives the residual; refined
+///    `refine_iterations` times by solving Eq. (2) for the residual.
 pub fn fine_adjust<S: TipSensor>(
     rig: &mut dyn Rig,
     sensor: &mut S,
@@ -549,31 +540,35 @@ pub fn fine_adjust<S: TipSensor>(
         return Ok(out);
     }
 
-    // 5. Apply at the standoff, measure both tips, refine, close the standoff.
-    let standoff = [0.0, -opts.standoff_um, 0.0];
-    let mut coeffs = solve_coefficients(add(d, standoff), tv)?;
+    // 5. Apply, measure, refine.
+    let template = sensor.capture("upper", &background, &upper0)?;
+    let rest_sweep = grab_at(&mut sweeps, opts, rig, upper_rest[2], upper_rest)?;
+    let upper_rest_t = sensor.template_tip(&template, &rest_sweep)?.tip_um;
+    let mut coeffs = c;
     let mut volts = nominal;
     let mut residual = d;
-    let apply = |rig: &mut dyn Rig, coeffs: Coefficients| -> Result<[f64; 3]> {
+    for it in 0..=opts.refine_iterations {
         let targets = [
             g_rest[0] + coeffs[0] * strokes[0],
             g_rest[1] - coeffs[1] * strokes[1],
             g_rest[2] - coeffs[2] * strokes[2],
         ];
-        let mut volts = [0.0; 3];
-        for (ch, v) in volts.iter_mut().enumerate() {
-            *v = servo(rig.fam(), ch, targets[ch], strokes[ch] / MAX_VOLTS, &opts.servo)?;
+        for ch in 0..3 {
+            volts[ch] = servo(
+                rig.fam(),
+                ch,
+                targets[ch],
+                strokes[ch] / MAX_VOLTS,
+                &opts.servo,
+            )?;
         }
-        Ok(volts)
-    };
-    for it in 0..=opts.refine_iterations {
-        volts = apply(rig, coeffs)?;
         let sw = grab_at(&mut sweeps, opts, rig, lower0.tip_um[2], lower0.tip_um)?;
-        let [u, l] = sensor.both_tips(&sw)?;
-        residual = add(sub(l.tip_um, u.tip_um), standoff);
+        let now = sensor.template_tip(&template, &sw)?.tip_um;
+        let upper_now = add(upper_rest, sub(now, upper_rest_t));
+        residual = sub(lower0.tip_um, upper_now);
         progress(&format!(
-            "applied {:.1} V, {:.1} V, {:.1} V: at the {} µm standoff, residual ({:.2}, {:.2}, {:.2}) µm",
-            volts[0], volts[1], volts[2], opts.standoff_um, residual[0], residual[1], residual[2]
+            "applied {:.1} V, {:.1} V, {:.1} V: residual ({:.2}, {:.2}, {:.2}) µm",
+            volts[0], volts[1], volts[2], residual[0], residual[1], residual[2]
         ));
         out.refinements = it;
         if it == opts.refine_iterations
@@ -587,15 +582,6 @@ pub fn fine_adjust<S: TipSensor>(
             break;
         }
         coeffs = next;
-    }
-    if opts.standoff_um != 0.0 {
-        let dc = solve_coefficients(scale(standoff, -1.0), tv)?;
-        coeffs = std::array::from_fn(|k| coeffs[k] + dc[k]);
-        volts = apply(rig, coeffs)?;
-        progress(&format!(
-            "closed the standoff: {:.1} V, {:.1} V, {:.1} V",
-            volts[0], volts[1], volts[2]
-        ));
     }
     out.alpha = coeffs[0];
     out.beta = coeffs[1];
