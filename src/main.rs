@@ -42,6 +42,8 @@ enum Command {
     Pick(cli::pick::PickArgs),
     /// Render a simulated focal stack with its ground truth.
     Simulate(cli::simulate::SimulateArgs),
+    /// Paper A's automated initial setup (FAM fine adjustment, Jacobian calibration) on the simulated rig.
+    Setup(cli::setup::SetupArgs),
     /// Score a stack result against a simulated stack's ground truth.
     Eval(cli::eval::EvalArgs),
     /// Locate finger tips, needles, a pipette and microspheres in 3D from one sweep.
@@ -76,6 +78,7 @@ fn main() -> ExitCode {
         Command::Pick(args) => cli::pick::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Eval(args) => cli::eval::run(args),
+        Command::Setup(args) => cli::setup::run(args),
         Command::Locate(args) => cli::locate::run(args),
         Command::Track(args) => cli::track::run(args),
     };

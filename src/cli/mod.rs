@@ -18,6 +18,7 @@ pub mod info;
 pub mod live;
 pub mod locate;
 pub mod pick;
+pub mod setup;
 pub mod simulate;
 pub mod stack;
 pub mod track;
