@@ -2,12 +2,16 @@
 //! scene of paper B (two micro-fingers and a 55 µm microsphere, SWING 80 µm,
 //! FRAME 2: 60 planes 1.33 µm apart), writes its frames and ground truth,
 //! stacks the frames from disk exactly as `allfocus stack` does, and writes a
-//! colourised depth image, a side-by-side picture and the accuracy figures.
+//! colourised depth image, a side-by-side picture and the accuracy figures,
+//! then locates the finger tips and the sphere in 3D (`overlay.png`).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use allfocus::eval::evaluate;
+use allfocus::locate::ltpm::{self, LtpmParams};
+use allfocus::locate::spheres::{self, SphereParams};
+use allfocus::locate::{overlay, Geometry};
 use allfocus::sim::{self, Scene, SimConfig};
 use allfocus::{io, FocusParams, Frame, Pixels};
 use anyhow::{Context, Result};
@@ -72,6 +76,34 @@ pub fn run(args: DemoArgs) -> Result<()> {
     )?;
     let report = evaluate(&truth, r)?;
 
+    // Paper B's 3D positions from the same sweep: tips by LTPM, the sphere by
+    // Hough + Contour-Depth Averaging, with an overlay picture.
+    let geom = Geometry {
+        um_per_px: truth.um_per_px,
+        swing_um: truth.swing_um,
+        planes: truth.planes,
+    };
+    let t = Instant::now();
+    let fingers = ltpm::analyse(r, &geom, &LtpmParams::default());
+    let spheres = spheres::locate_spheres(r, &geom, &SphereParams::default());
+    let locate_ms = t.elapsed().as_secs_f64() * 1e3;
+    let mut img = overlay::base(&r.aif);
+    if let Ok(f) = &fingers {
+        overlay::draw_lines(&mut img, &f.lines);
+        overlay::draw_tips(
+            &mut img,
+            &f.fingers.iter().map(|f| f.tip.clone()).collect::<Vec<_>>(),
+        );
+    }
+    if let Ok(s) = &spheres {
+        overlay::draw_spheres(&mut img, s);
+    }
+    let (ow, oh) = img.dimensions();
+    io::write_png(
+        out.join("overlay.png"),
+        &Frame::rgb8(ow, oh, img.into_raw())?,
+    )?;
+
     let s = &done.summary;
     say!(
         "allfocus demo: micro hand with a 55 µm sphere, {} planes of {}x{} {}, SWING {} µm ({:.3} µm per plane)",
@@ -98,8 +130,55 @@ pub fn run(args: DemoArgs) -> Result<()> {
         s.timings.encode_s
     );
     super::eval::print_report(&report);
+    say!("  located in {locate_ms:.1} ms (LTPM tips, Hough + Contour-Depth Averaging), error against the truth:");
+    match &fingers {
+        Ok(f) => {
+            for d in &f.fingers {
+                let t = &d.tip;
+                let err = truth.fingers.iter().find(|g| g.name == t.name).map(|g| {
+                    (
+                        (t.tip_um[0] - g.tip_um[0]).hypot(t.tip_um[1] - g.tip_um[1]),
+                        t.tip_um[2] - g.tip_um[2],
+                    )
+                });
+                say!(
+                    "    {:>6} tip ({:.1}, {:.1}, {:.1}) µm, lines {}{}",
+                    t.name,
+                    t.tip_um[0],
+                    t.tip_um[1],
+                    t.tip_um[2],
+                    d.pattern,
+                    err.map(|(xy, z)| format!(": xy {xy:.2} µm, z {z:+.2} µm"))
+                        .unwrap_or_default()
+                );
+            }
+        }
+        Err(e) => say!("    fingers: {e}"),
+    }
+    match &spheres {
+        Ok(found) => {
+            for s in found.iter().take(1) {
+                let err = truth.spheres.first().map(|g| {
+                    (
+                        (s.center_um[0] - g.center_um[0]).hypot(s.center_um[1] - g.center_um[1]),
+                        s.center_um[2] - g.center_um[2],
+                    )
+                });
+                say!(
+                    "    sphere centre ({:.1}, {:.1}, {:.1}) µm, diameter {:.1} µm{}",
+                    s.center_um[0],
+                    s.center_um[1],
+                    s.center_um[2],
+                    2.0 * s.radius_um,
+                    err.map(|(xy, z)| format!(": xy {xy:.2} µm, z {z:+.2} µm"))
+                        .unwrap_or_default()
+                );
+            }
+        }
+        Err(e) => say!("    spheres: {e}"),
+    }
     say!(
-        "  results in {}: {}, depth_color.png, side_by_side.png (a raw frame | AIF | depth)",
+        "  results in {}: {}, depth_color.png, side_by_side.png (a raw frame | AIF | depth), overlay.png (lines, tips, sphere)",
         out.display(),
         s.outputs.join(", ")
     );
