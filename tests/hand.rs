@@ -464,7 +464,7 @@ fn full_setup_with_the_truth_double() {
 #[test]
 fn full_setup_with_locate() {
     let b = Bounds {
-        residual_um: 4.0,
+        residual_um: 2.5,
         measured_um: 8.0,
         direction: 0.15,
         reprojection_um: 1.3,

@@ -197,7 +197,12 @@ pub struct FineAdjustOptions {
     pub workspace_steps: usize,
     /// A tip closer than this to the image border is taken as lost, pixels.
     pub border_margin_px: f64,
-    /// Measure-and-correct iterations after the first adjustment.
+    /// Measure-and-correct iterations after the first adjustment. Default 0:
+    /// with the two tips on top of each other the template can lock onto
+    /// the other tip, so the measured residual is off by up to ~3.6 µm in x
+    /// (along the needles) and correcting on it made the true residual worse
+    /// (20 simulated rigs: x up to 2.6 µm with one iteration, 1.4 µm without;
+    /// docs/accuracy.md). The measured residual is still reported.
     pub refine_iterations: usize,
     /// Refine only while some axis of the measured residual exceeds this, µm.
     pub refine_tolerance_um: f64,
@@ -218,7 +223,7 @@ impl Default for FineAdjustOptions {
             roi_px: 192,
             workspace_steps: 6,
             border_margin_px: 8.0,
-            refine_iterations: 1,
+            refine_iterations: 0,
             refine_tolerance_um: 1.0,
             servo: ServoOptions::default(),
         }
