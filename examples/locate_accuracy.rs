@@ -91,7 +91,10 @@ fn tips_by(
         _ => {
             // The template is taken once from the silhouette's tip (paper A
             // §V.A step 1), then found again in the sweep.
-            let tp = TemplateParams::default();
+            let tp = TemplateParams {
+                layout,
+                ..TemplateParams::default()
+            };
             silhouette::locate_needles(&result.aif, &frames, &geom, &sp)?
                 .into_iter()
                 .map(|t| {

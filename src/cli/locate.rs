@@ -339,7 +339,10 @@ pub fn run(args: LocateArgs) -> Result<()> {
                     // The template is taken once from the silhouette tip
                     // (paper A §V.A step 1), then found again in the sweep.
                     tips.and_then(|tips| {
-                        let tp = TemplateParams::default();
+                        let tp = TemplateParams {
+                            layout: params.layout,
+                            ..TemplateParams::default()
+                        };
                         tips.into_iter()
                             .map(|t| {
                                 let tpl =

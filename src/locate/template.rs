@@ -17,7 +17,7 @@
 //! few tens of ms).
 
 use super::zfocus::focus_curve;
-use super::{not_found, Geometry, Method, Tip};
+use super::{not_found, Geometry, Layout, Method, Tip};
 use crate::error::{Error, Result};
 use crate::focus::FocusParams;
 use crate::frame::Frame;
@@ -38,6 +38,14 @@ pub struct TemplateParams {
     pub focus: FocusParams,
     /// Where to match in the AIF image (the whole image when `None`).
     pub search: Option<Rect>,
+    /// How the glass enters the image: its axis from the tip toward the base
+    /// is +x (horizontal, paper A) or +y (vertical).
+    pub layout: Layout,
+    /// Refines the matched tip along that axis by up to this many pixels
+    /// ([`super::ltpm::refine_tip`]; 0: the NCC placement as paper A). A
+    /// needle looks alike along its own axis, so NCC places its tip worst
+    /// there; the end of the glass's dark pixels pins it.
+    pub refine_tip_px: f64,
 }
 
 impl Default for TemplateParams {
@@ -49,6 +57,8 @@ impl Default for TemplateParams {
             window_half_px: 8,
             focus: FocusParams::PAPER,
             search: None,
+            layout: Layout::Horizontal,
+            refine_tip_px: 6.0,
         }
     }
 }
@@ -152,7 +162,15 @@ pub fn locate_with_template(
         .filter_map(|(k, m)| m.map(|m| (k, m)))
         .max_by(|a, b| a.1.score.total_cmp(&b.1.score).then(b.0.cmp(&a.0)))
         .ok_or_else(|| not_found("template: no placement in the focal images"))?;
-    let tip_px = m.locate(template.tip_offset_px[0], template.tip_offset_px[1]);
+    let mut tip_px = m.locate(template.tip_offset_px[0], template.tip_offset_px[1]);
+    if params.refine_tip_px > 0.0 {
+        let u = match params.layout {
+            Layout::Horizontal => [1.0, 0.0],
+            Layout::Vertical => [0.0, 1.0],
+        };
+        let inside = [tip_px[0] + 3.0 * u[0], tip_px[1] + 3.0 * u[1]];
+        tip_px = super::ltpm::refine_tip(&gray, inside, u, params.refine_tip_px + 3.0);
+    }
     // Steps 4–5: Z from the partial images at (X, Y).
     let curve = focus_curve(frames, tip_px, params.window_half_px, &params.focus, geom)?;
     let xy = geom.px_to_um(tip_px);
