@@ -9,26 +9,10 @@ use allfocus::locate::ltpm::{self, LtpmParams};
 use allfocus::locate::silhouette::{self, SilhouetteParams};
 use allfocus::locate::spheres::{self, SphereParams};
 use allfocus::locate::template::{self, TemplateParams, TipTemplate};
-use allfocus::locate::{Geometry, Layout, Tip, ZSource};
+use allfocus::locate::{Layout, Tip, ZSource};
 use allfocus::sim::scene::Object;
 use allfocus::sim::{self, Scene, SimConfig, SimStack};
-use allfocus::{Backend, Frame, StackResult};
-
-fn geometry(stack: &SimStack) -> Geometry {
-    Geometry {
-        um_per_px: stack.truth.um_per_px,
-        swing_um: stack.truth.swing_um,
-        planes: stack.truth.planes,
-    }
-}
-
-fn plane_frames(stack: &SimStack) -> Vec<Frame> {
-    let mut frames = stack.frames.clone();
-    for (f, &k) in stack.frames.iter().zip(&stack.truth.plane_index) {
-        frames[k] = f.clone();
-    }
-    frames
-}
+use allfocus::{Backend, StackResult};
 
 #[derive(Default)]
 struct Errors {
@@ -78,8 +62,8 @@ fn tips_by(
     stack: &SimStack,
     result: &StackResult,
 ) -> allfocus::Result<Vec<Tip>> {
-    let geom = geometry(stack);
-    let frames = plane_frames(stack);
+    let geom = stack.truth.geometry();
+    let frames = stack.frames_in_plane_order();
     let sp = SilhouetteParams {
         layout,
         ..SilhouetteParams::default()
@@ -181,7 +165,7 @@ fn main() -> allfocus::Result<()> {
             let result = stack.run_stacker(Backend::Cpu)?;
             let truth = &stack.truth.spheres[0];
             let Ok(found_spheres) =
-                spheres::locate_spheres(&result, &geometry(&stack), &SphereParams::default())
+                spheres::locate_spheres(&result, &stack.truth.geometry(), &SphereParams::default())
             else {
                 continue;
             };
@@ -233,7 +217,8 @@ fn main() -> allfocus::Result<()> {
         }
         let stack = sim::render_model(&cfg, &model)?;
         let result = stack.run_stacker(Backend::Cpu)?;
-        if let Ok(s) = spheres::locate_spheres(&result, &geometry(&stack), &SphereParams::default())
+        if let Ok(s) =
+            spheres::locate_spheres(&result, &stack.truth.geometry(), &SphereParams::default())
         {
             moved.push(dz);
             measured.push(s[0].center_um[2]);
@@ -258,7 +243,7 @@ fn main() -> allfocus::Result<()> {
             }
             let stack = sim::render_model(&cfg, &model)?;
             let result = stack.run_stacker(Backend::Cpu)?;
-            if let Ok(tips) = ltpm::locate_fingers(&result, &geometry(&stack), &params) {
+            if let Ok(tips) = ltpm::locate_fingers(&result, &stack.truth.geometry(), &params) {
                 let finger = name.split(' ').next().unwrap_or(name);
                 if let Some(t) = tips.iter().find(|t| t.name == finger) {
                     moved.push(dz);

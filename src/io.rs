@@ -534,6 +534,14 @@ pub fn stage(
     Ok(staged)
 }
 
+/// Stages `bytes` as the content of `path` (see [`stage`]).
+pub fn stage_bytes(path: impl AsRef<Path>, bytes: &[u8]) -> Result<Staged> {
+    let path = path.as_ref();
+    stage(path, |w| {
+        w.write_all(bytes).map_err(|source| Error::io(path, source))
+    })
+}
+
 /// Writes `path` atomically (`NAME.tmp`, then a rename).
 pub fn write_atomic(
     path: impl AsRef<Path>,

@@ -386,21 +386,8 @@ fn a_circle_cut_by_the_border_is_not_reported() {
 fn render(cfg: &SimConfig) -> (SimStack, StackResult, Geometry) {
     let stack = sim::render(cfg).unwrap();
     let result = stack.run_stacker(Backend::Cpu).unwrap();
-    let geom = Geometry {
-        um_per_px: stack.truth.um_per_px,
-        swing_um: stack.truth.swing_um,
-        planes: stack.truth.planes,
-    };
+    let geom = stack.truth.geometry();
     (stack, result, geom)
-}
-
-/// Frames in plane order (plane 0 first).
-fn plane_frames(stack: &SimStack) -> Vec<Frame> {
-    let mut frames = vec![stack.frames[0].clone(); stack.frames.len()];
-    for (f, &k) in stack.frames.iter().zip(&stack.truth.plane_index) {
-        frames[k] = f.clone();
-    }
-    frames
 }
 
 #[test]
@@ -481,7 +468,7 @@ fn silhouette_and_template_tips_on_the_needles_scene() {
         ..SimConfig::for_scene(Scene::Needles)
     };
     let (stack, result, geom) = render(&cfg);
-    let frames = plane_frames(&stack);
+    let frames = stack.frames_in_plane_order();
     let tips =
         silhouette::locate_needles(&result.aif, &frames, &geom, &SilhouetteParams::default())
             .unwrap();
@@ -536,15 +523,11 @@ fn background_subtraction_isolates_the_moving_needle() {
     }
     let after = sim::render_model(&cfg, &model).unwrap();
     let now = after.run_stacker(Backend::Cpu).unwrap();
-    let geom = Geometry {
-        um_per_px: after.truth.um_per_px,
-        swing_um: after.truth.swing_um,
-        planes: after.truth.planes,
-    };
+    let geom = after.truth.geometry();
     let tip = silhouette::locate_moving_needle(
         &now.aif,
         &bg.aif,
-        &plane_frames(&after),
+        &after.frames_in_plane_order(),
         &geom,
         &SilhouetteParams::default(),
     )

@@ -10,8 +10,8 @@ use std::time::Instant;
 
 use allfocus::eval::evaluate;
 use allfocus::locate::ltpm::{self, LtpmParams};
+use allfocus::locate::overlay;
 use allfocus::locate::spheres::{self, SphereParams};
-use allfocus::locate::{overlay, Geometry};
 use allfocus::sim::{self, Scene, SimConfig};
 use allfocus::{io, FocusParams, Frame, Pixels};
 use anyhow::{Context, Result};
@@ -78,11 +78,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
 
     // Paper B's 3D positions from the same sweep: tips by LTPM, the sphere by
     // Hough + Contour-Depth Averaging, with an overlay picture.
-    let geom = Geometry {
-        um_per_px: truth.um_per_px,
-        swing_um: truth.swing_um,
-        planes: truth.planes,
-    };
+    let geom = truth.geometry();
     let t = Instant::now();
     let fingers = ltpm::analyse(r, &geom, &LtpmParams::default());
     let spheres = spheres::locate_spheres(r, &geom, &SphereParams::default());

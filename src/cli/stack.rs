@@ -4,7 +4,6 @@
 //! place together at the end, so a failed run leaves none of them behind.
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -449,17 +448,12 @@ fn stage_json(path: &Path, value: &impl Serialize) -> allfocus::Result<Staged> {
     let mut bytes = serde_json::to_vec_pretty(value)
         .map_err(|e| Error::InvalidParameter(format!("summary: {e}")))?;
     bytes.push(b'\n');
-    io::stage(path, |w| {
-        w.write_all(&bytes).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })
-    })
+    io::stage_bytes(path, &bytes)
 }
 
 /// Renames every staged file into place; if one rename fails, the files
 /// already renamed are removed and the rest are dropped (their temps removed).
-fn commit_all(staged: Vec<Staged>) -> allfocus::Result<Vec<PathBuf>> {
+pub fn commit_all(staged: Vec<Staged>) -> allfocus::Result<Vec<PathBuf>> {
     let mut done = Vec::with_capacity(staged.len());
     for s in staged {
         match s.commit() {

@@ -252,17 +252,10 @@ pub fn run(args: TrackArgs) -> Result<()> {
         ));
     }
     let json = serde_json::to_vec_pretty(&summary).context("cannot encode track.json")?;
-    let write = |name: &str, bytes: &[u8]| {
-        let path = args.out.join(name);
-        allfocus::io::stage(&path, |o| {
-            use std::io::Write;
-            o.write_all(bytes).map_err(|e| allfocus::Error::Io {
-                path: path.clone(),
-                source: e,
-            })
-        })
-    };
-    let mut staged = vec![write(TRACK_CSV, csv.as_bytes())?, write(TRACK_JSON, &json)?];
+    let mut staged = vec![
+        allfocus::io::stage_bytes(args.out.join(TRACK_CSV), csv.as_bytes())?,
+        allfocus::io::stage_bytes(args.out.join(TRACK_JSON), &json)?,
+    ];
     if let Some(img) = last_overlay {
         let (w, h) = img.dimensions();
         let frame = Frame::rgb8(w, h, img.into_raw())?;
@@ -271,9 +264,7 @@ pub fn run(args: TrackArgs) -> Result<()> {
             &frame,
         )?);
     }
-    for s in staged {
-        s.commit()?;
-    }
+    super::stack::commit_all(staged)?;
     say!(
         "tracked {} sweeps at {} µm/s: success {:.1} % (found {:.1} %), search median {:.2} ms (p99 {:.2}), xy RMS {:.2} µm, z RMS {:.2} µm",
         summary.sweeps,

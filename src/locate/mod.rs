@@ -143,6 +143,7 @@ pub(crate) fn not_found(what: impl Into<String>) -> Error {
 
 pub mod ltpm;
 pub mod overlay;
+pub mod refine;
 pub mod silhouette;
 pub mod spheres;
 pub mod template;

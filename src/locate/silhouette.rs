@@ -10,7 +10,7 @@
 //!    right border are the needles.
 //! 4. The tip (X, Y) is the left end of each silhouette (paper A's layout:
 //!    tips at the left, condition (2)), refined along the needle's axis past
-//!    what the erosion cut off ([`super::ltpm::refine_tip`]).
+//!    what the erosion cut off ([`super::refine::refine_tip`]).
 //! 5. Z by the partial-image IQM of [`super::zfocus`] around the tip.
 //!
 //! The needle named `upper` is the one with the larger z, `lower` the other
@@ -212,7 +212,7 @@ fn needle_regions(comp: &Components, params: &SilhouetteParams) -> Vec<Region> {
 /// erosion cut off (the tip is thinner than the structuring element).
 fn needle_tip(aif: &Frame, branch: &Branch, params: &SilhouetteParams) -> [f64; 2] {
     if params.refine_tip_px > 0.0 {
-        super::ltpm::refine_tip(
+        super::refine::refine_tip(
             &vision::to_gray8(aif),
             branch.start,
             axis_of(branch, params.layout),

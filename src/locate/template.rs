@@ -42,7 +42,7 @@ pub struct TemplateParams {
     /// is +x (horizontal, paper A) or +y (vertical).
     pub layout: Layout,
     /// Refines the matched tip along that axis by up to this many pixels
-    /// ([`super::ltpm::refine_tip`]; 0: the NCC placement as paper A). A
+    /// ([`super::refine::refine_tip`]; 0: the NCC placement as paper A). A
     /// needle looks alike along its own axis, so NCC places its tip worst
     /// there; the end of the glass's dark pixels pins it.
     pub refine_tip_px: f64,
@@ -169,7 +169,7 @@ pub fn locate_with_template(
             Layout::Vertical => [0.0, 1.0],
         };
         let inside = [tip_px[0] + 3.0 * u[0], tip_px[1] + 3.0 * u[1]];
-        tip_px = super::ltpm::refine_tip(&gray, inside, u, params.refine_tip_px + 3.0);
+        tip_px = super::refine::refine_tip(&gray, inside, u, params.refine_tip_px + 3.0);
     }
     // Steps 4–5: Z from the partial images at (X, Y).
     let curve = focus_curve(frames, tip_px, params.window_half_px, &params.focus, geom)?;

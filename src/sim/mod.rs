@@ -329,6 +329,16 @@ impl SimStack {
         .with_swing(self.truth.swing_um as f32)
     }
 
+    /// The frames in plane order (plane 0 first), as the focal-stack
+    /// locators take them.
+    pub fn frames_in_plane_order(&self) -> Vec<Frame> {
+        let mut frames = self.frames.clone();
+        for (f, &k) in self.frames.iter().zip(&self.truth.plane_index) {
+            frames[k] = f.clone();
+        }
+        frames
+    }
+
     /// Runs one sweep through a [`Stacker`], pushing frames in file order
     /// with their nominal planes.
     pub fn run_stacker(&self, backend: Backend) -> Result<StackResult> {

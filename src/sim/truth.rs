@@ -112,6 +112,15 @@ fn placeholder_frame() -> Frame {
 }
 
 impl Truth {
+    /// The pixel size and sweep of the stack, as [`crate::locate`] takes them.
+    pub fn geometry(&self) -> crate::locate::Geometry {
+        crate::locate::Geometry {
+            um_per_px: self.um_per_px,
+            swing_um: self.swing_um,
+            planes: self.planes,
+        }
+    }
+
     /// The frames' pixel format.
     pub fn format(&self) -> PixelFormat {
         if self.bit_depth == 8 {
