@@ -23,7 +23,8 @@
 use rayon::prelude::*;
 
 use super::{
-    finalize_pixel, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
+    depth_and_confidence, fast_ln, peak_offset_from_logs, refined_offset, Neighbour, StackConfig,
+    StackResult, SweepEngine, SweepParams, UNKNOWN,
 };
 use crate::error::Result;
 use crate::focus::{measure_map, FocusMeasure, FocusParams};
@@ -425,6 +426,104 @@ impl<L: Lane, P: Pix> Band<L, P> {
     }
 }
 
+impl<L: Lane, P: Pix> Band<L, P> {
+    /// [`Band::finalize`] compiled for the vector extension the CPU has.
+    fn finalize_dispatch(
+        &self,
+        simd: Simd,
+        g: Geometry,
+        p: &SweepParams,
+        heights: &[u8],
+        o: &mut OutputsMut<'_, P>,
+    ) {
+        match simd {
+            Simd::Baseline => self.finalize(g, p, heights, o),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx2` is only detected on CPUs that report AVX2.
+            Simd::Avx2 => unsafe { self.finalize_avx2(g, p, heights, o) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx512` is only detected on CPUs that report AVX-512 F and BW.
+            Simd::Avx512 => unsafe { self.finalize_avx512(g, p, heights, o) },
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx2")]
+    unsafe fn finalize_avx512(
+        &self,
+        g: Geometry,
+        p: &SweepParams,
+        heights: &[u8],
+        o: &mut OutputsMut<'_, P>,
+    ) {
+        self.finalize(g, p, heights, o)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn finalize_avx2(
+        &self,
+        g: Geometry,
+        p: &SweepParams,
+        heights: &[u8],
+        o: &mut OutputsMut<'_, P>,
+    ) {
+        self.finalize(g, p, heights, o)
+    }
+
+    /// Finalises the band's pixels ([`super::finalize_pixel`]) into `o`, the band's
+    /// rows of the outputs, one register block at a time: the float work
+    /// (three logarithms and the divisions) runs in vector lanes.
+    #[inline(always)]
+    fn finalize(&self, g: Geometry, p: &SweepParams, heights: &[u8], o: &mut OutputsMut<'_, P>) {
+        let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
+        let last = heights.len() - 1;
+        for y in 0..self.y1 - self.y0 {
+            for x0 in (0..g.wp).step_by(BLOCK) {
+                let at = y * g.wp + x0;
+                let key: &[L::Key; BLOCK] = block(&self.key, at);
+                let left: &[L; BLOCK] = block(&self.left, at);
+                let right: &[L; BLOCK] = block(&self.right, at);
+                let sum: &[L::Sum; BLOCK] = block(&self.sum, at);
+                let (mut plane, mut iqm) = ([0u32; BLOCK], [0u32; BLOCK]);
+                let (mut l, mut r, mut s) = ([0u32; BLOCK], [0u32; BLOCK], [0f32; BLOCK]);
+                for i in 0..BLOCK {
+                    plane[i] = 0xFFFF - L::key_inv(key[i]) as u32;
+                    iqm[i] = L::key_iqm(key[i]);
+                    (l[i], r[i]) = (un(left[i]), un(right[i]));
+                    let sum = L::sum_u64(sum[i]);
+                    s[i] = (sum >> 32) as u32 as f32 * 4294967296.0 + sum as u32 as f32;
+                }
+                // The same steps as `finalize_pixel`, each in a loop of its own
+                // so that every one vectorises.
+                let ln = |v: &[u32; BLOCK]| v.map(|v| fast_ln(v as f32));
+                let (ln_l, ln_c, ln_r) = (ln(&l), ln(&iqm), ln(&r));
+                let mut offset = [0f32; BLOCK];
+                for i in 0..BLOCK {
+                    let logs = [ln_l[i], ln_c[i], ln_r[i]];
+                    let o = peak_offset_from_logs(l[i], iqm[i], r[i], logs);
+                    offset[i] = refined_offset(p, plane[i], l[i], r[i], o);
+                }
+                let (mut depth, mut confidence) = ([0f32; BLOCK], [0f32; BLOCK]);
+                for i in 0..BLOCK {
+                    (depth[i], confidence[i]) =
+                        depth_and_confidence(p, plane[i], iqm[i], offset[i], s[i]);
+                }
+                let n = BLOCK.min(g.w - x0.min(g.w));
+                let i0 = y * g.w + x0;
+                for i in 0..n {
+                    o.index[i0 + i] = plane[i] as u16;
+                    o.height[i0 + i] = heights[(plane[i] as usize).min(last)];
+                }
+                o.peak[i0..i0 + n].copy_from_slice(&iqm[..n]);
+                o.depth[i0..i0 + n].copy_from_slice(&depth[..n]);
+                o.confidence[i0..i0 + n].copy_from_slice(&confidence[..n]);
+            }
+            o.aif[y * g.w..(y + 1) * g.w].copy_from_slice(&self.aif[y * g.wp..y * g.wp + g.w]);
+        }
+    }
+}
+
 /// All bands and the batch of one lane/sample/pixel combination.
 struct Engine<L: Lane, S: Sample, P: Pix> {
     g: Geometry,
@@ -534,7 +633,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
     /// Flushes the batch, finalises every pixel into `out` and resets the state.
     fn finish(&mut self, p: &SweepParams, out: &mut Outputs<P>) {
         self.flush();
-        let (w, wp) = (self.g.w, self.g.wp);
+        let w = self.g.w;
         out.resize(w * self.g.h);
         // Split every output by band rows, then fill the bands in parallel.
         let mut parts = Vec::with_capacity(self.bands.len());
@@ -550,31 +649,9 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         let heights: Vec<u8> = (0..p.planes)
             .map(|k| super::height_of(k, p.planes))
             .collect();
-        self.bands.par_iter_mut().zip(parts).for_each(|(b, o)| {
-            for y in 0..b.y1 - b.y0 {
-                let (row, state) = (y * w..(y + 1) * w, y * wp..y * wp + w);
-                let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
-                for (x, (((&k, &l), &r), &sum)) in b.key[state.clone()]
-                    .iter()
-                    .zip(&b.left[state.clone()])
-                    .zip(&b.right[state.clone()])
-                    .zip(&b.sum[state.clone()])
-                    .enumerate()
-                {
-                    let plane = 0xFFFF - L::key_inv(k) as u32;
-                    let iqm = L::key_iqm(k);
-                    let sum = L::sum_u64(sum);
-                    let f =
-                        finalize_pixel(p, plane, iqm, un(l), un(r), sum as u32, (sum >> 32) as u32);
-                    let i = row.start + x;
-                    o.index[i] = plane as u16;
-                    o.height[i] = heights[(plane as usize).min(heights.len() - 1)];
-                    o.peak[i] = iqm;
-                    o.depth[i] = f.depth_um;
-                    o.confidence[i] = f.confidence;
-                }
-                o.aif[row].copy_from_slice(&b.aif[state]);
-            }
+        let (g, simd) = (self.g, self.simd);
+        self.bands.par_iter_mut().zip(parts).for_each(|(b, mut o)| {
+            b.finalize_dispatch(simd, g, p, &heights, &mut o);
             b.reset();
         });
     }

@@ -193,11 +193,19 @@ pub fn fast_ln(x: f32) -> f32 {
 /// curve is flat; clamped to ±½. Written in f32 exactly as the shader is.
 #[inline(always)]
 pub fn peak_offset(left: u32, centre: u32, right: u32) -> f32 {
+    let logs = [left, centre, right].map(|v| fast_ln(v as f32));
+    peak_offset_from_logs(left, centre, right, logs)
+}
+
+/// [`peak_offset`] given `ln` of the three values, so that a caller can take
+/// the logarithms of many pixels in one vector loop.
+#[inline(always)]
+pub fn peak_offset_from_logs(left: u32, centre: u32, right: u32, logs: [f32; 3]) -> f32 {
     let (l, c, r) = (left as f32, centre as f32, right as f32);
     // Both fits are computed and one is selected, so that loops over pixels
     // vectorise; the one not selected may be garbage (ln 0, a zero divisor).
     let gaussian = left > 0 && centre > 0 && right > 0;
-    let (ll, lc, lr) = (fast_ln(l), fast_ln(c), fast_ln(r));
+    let [ll, lc, lr] = logs;
     let num = if gaussian { ll - lr } else { l - r };
     let den = if gaussian {
         2.0 * (ll - 2.0 * lc + lr)
@@ -228,19 +236,50 @@ pub fn finalize_pixel(
     sum_lo: u32,
     sum_hi: u32,
 ) -> Finalized {
-    let interior = best_plane > 0 && best_plane + 1 < p.planes;
-    let refine = interior && left != UNKNOWN && right != UNKNOWN;
-    let offset = peak_offset(left, best_iqm, right);
-    let depth_um = (best_plane as f32 + if refine { offset } else { 0.0 }) * p.plane_um;
+    let offset = refined_offset(
+        p,
+        best_plane,
+        left,
+        right,
+        peak_offset(left, best_iqm, right),
+    );
     let sum = sum_hi as f32 * 4294967296.0 + sum_lo as f32;
-    let mean = sum / p.planes as f32;
-    let ratio = (1.0 - mean / best_iqm as f32).max(0.0);
-    let confidence = if best_iqm > 0 { ratio } else { 0.0 };
+    let (depth_um, confidence) = depth_and_confidence(p, best_plane, best_iqm, offset, sum);
     Finalized {
         height: height_of(best_plane, p.planes),
         depth_um,
         confidence,
     }
+}
+
+/// The sub-plane offset [`finalize_pixel`] applies: `offset` where both
+/// neighbours of k* were seen and k* is not at a stack end, else 0.
+#[inline(always)]
+pub fn refined_offset(p: &SweepParams, best_plane: u32, left: u32, right: u32, offset: f32) -> f32 {
+    let interior = best_plane > 0 && best_plane + 1 < p.planes;
+    let refine = interior && left != UNKNOWN && right != UNKNOWN;
+    if refine {
+        offset
+    } else {
+        0.0
+    }
+}
+
+/// Depth in µm and confidence of [`finalize_pixel`] from the refined offset
+/// and the focus sum over the sweep.
+#[inline(always)]
+pub fn depth_and_confidence(
+    p: &SweepParams,
+    best_plane: u32,
+    best_iqm: u32,
+    offset: f32,
+    sum: f32,
+) -> (f32, f32) {
+    let depth_um = (best_plane as f32 + offset) * p.plane_um;
+    let mean = sum / p.planes as f32;
+    let ratio = (1.0 - mean / best_iqm as f32).max(0.0);
+    let confidence = if best_iqm > 0 { ratio } else { 0.0 };
+    (depth_um, confidence)
 }
 
 /// The result of one sweep.
