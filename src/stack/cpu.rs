@@ -243,9 +243,22 @@ fn block_mut<T, const B: usize>(s: &mut [T], at: usize) -> &mut [T; B] {
 /// sample rows y−r…y+r (clamped).
 #[inline(always)]
 fn disp_block<S: Sample, L: Lane>(rows: &[&[S]], r: usize, x0: usize) -> [L; BLOCK] {
+    match r {
+        // The paper's radius, unrolled so that the accumulator stays in registers.
+        1 => disp_block_r::<S, L, 1>(rows, x0),
+        _ => disp_block_r::<S, L, 0>(rows, x0),
+    }
+}
+
+/// [`disp_block`] for a radius known at compile time (`R` ≥ 1), or given by
+/// the number of rows (`R` = 0).
+#[inline(always)]
+fn disp_block_r<S: Sample, L: Lane, const R: usize>(rows: &[&[S]], x0: usize) -> [L; BLOCK] {
+    let r = if R > 0 { R } else { rows.len() / 2 };
     let c: &[S; BLOCK] = block(rows[r], x0 + r);
     let mut acc = [L::default(); BLOCK];
-    for (q, row) in rows.iter().enumerate() {
+    for q in 0..=2 * r {
+        let row = rows[q];
         for p in 0..=2 * r {
             if q == r && p == r {
                 continue;
@@ -257,6 +270,22 @@ fn disp_block<S: Sample, L: Lane>(rows: &[&[S]], r: usize, x0: usize) -> [L; BLO
         }
     }
     acc
+}
+
+/// The horizontal half of the separable area sum: `out[x] = Σ_{j ≤ 2a} v[x + j]`,
+/// one register block at a time.
+#[inline(always)]
+fn area_sum_row<L: Lane>(v: &[L], a: usize, out: &mut [L]) {
+    for x0 in (0..out.len()).step_by(BLOCK) {
+        let mut acc: [L; BLOCK] = *block(v, x0);
+        for j in 1..=2 * a {
+            let t: &[L; BLOCK] = block(v, x0 + j);
+            for i in 0..BLOCK {
+                acc[i] = acc[i].wadd(t[i]);
+            }
+        }
+        *block_mut(out, x0) = acc;
+    }
 }
 
 /// A row band's share of the sweep state, and its scratch rows.
@@ -379,12 +408,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     vsum[a + g.w..a + g.w + a]
                         .iter_mut()
                         .for_each(|v| *v = last);
-                    iqm_row.copy_from_slice(&vsum[..wp]);
-                    for j in 1..=2 * a {
-                        for (o, &v) in iqm_row.iter_mut().zip(&vsum[j..j + wp]) {
-                            *o = o.wadd(v);
-                        }
-                    }
+                    area_sum_row(vsum, a, iqm_row);
                 } else {
                     // A measure computed ahead into a map (all but IQM).
                     for (o, &v) in iqm_row.iter_mut().zip(&slot.map[y * g.w..(y + 1) * g.w]) {
