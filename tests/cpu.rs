@@ -150,9 +150,23 @@ fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
 }
 
 fn run(cfg: StackConfig, frames: &[Frame], order: &[usize]) -> allfocus::StackResult {
+    run_flushed(cfg, frames, order, 0)
+}
+
+/// Like [`run`], calling `Stacker::flush` after the i-th push where bit i of
+/// `flush_mask` is set (an idle real-time worker does that).
+fn run_flushed(
+    cfg: StackConfig,
+    frames: &[Frame],
+    order: &[usize],
+    flush_mask: u64,
+) -> allfocus::StackResult {
     let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
-    for &k in order {
+    for (i, &k) in order.iter().enumerate() {
         s.push(&frames[k], k).unwrap();
+        if flush_mask >> (i % 64) & 1 == 1 {
+            s.flush();
+        }
     }
     s.finish().unwrap()
 }
@@ -173,8 +187,10 @@ proptest! {
             st = st.wrapping_mul(6364136223846793005).wrapping_add(1);
             shuffled.swap(i, (st >> 33) as usize % (i + 1));
         }
-        for (name, order) in [("up", &up), ("down", &down), ("shuffled", &shuffled)] {
-            let got = run(cfg, &frames, order);
+        let cases = [("up", &up, 0), ("down", &down, 0), ("shuffled", &shuffled, 0),
+            ("up, flushed between pushes", &up, shuffle_seed | 1)];
+        for (name, order, flush_mask) in cases {
+            let got = run_flushed(cfg, &frames, order, flush_mask);
             prop_assert_eq!(&got.index, &want.index, "index, {} order", name);
             prop_assert_eq!(&got.aif, &want.aif, "aif, {} order", name);
             prop_assert_eq!(&got.height_map, &want.height_map, "height, {} order", name);

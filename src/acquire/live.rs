@@ -161,6 +161,8 @@ pub struct LiveOptions {
     pub snapshots: Option<PathBuf>,
     /// Seconds between snapshots.
     pub snapshot_every_s: f64,
+    /// [`crate::acquire::AcquireConfig::idle_flush`].
+    pub idle_flush: bool,
 }
 
 impl Default for LiveOptions {
@@ -173,6 +175,7 @@ impl Default for LiveOptions {
             duplicates: Duplicates::KeepSharper,
             ring_frames: None,
             warmup_sweeps: 2,
+            idle_flush: true,
             snapshots: None,
             snapshot_every_s: 1.0,
         }
@@ -237,6 +240,7 @@ pub struct LiveReport {
     pub backend: String,
     pub back_pressure: BackPressure,
     pub duplicates: Duplicates,
+    pub idle_flush: bool,
     pub ring_frames: usize,
     /// Wall time of the run, s.
     pub seconds: f64,
@@ -267,6 +271,7 @@ pub fn run(
     config.backend = opts.backend;
     config.back_pressure = opts.back_pressure;
     config.duplicates = opts.duplicates;
+    config.idle_flush = opts.idle_flush;
     if let Some(n) = opts.ring_frames {
         config.ring_frames = n;
     }
@@ -351,6 +356,7 @@ pub fn run(
             backend,
             back_pressure: opts.back_pressure,
             duplicates: opts.duplicates,
+            idle_flush: opts.idle_flush,
             ring_frames,
             seconds: elapsed,
             snapshots,

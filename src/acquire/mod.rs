@@ -113,6 +113,11 @@ pub struct AcquireConfig {
     pub min_planes: usize,
     /// The sweep in progress at close (default [`OnClose::Emit`]).
     pub on_close: OnClose,
+    /// Let the stacker work off the frames it batches whenever the worker
+    /// has nothing queued (default true): the sweep's end then has only its
+    /// last frames and the finalisation left, which lowers the latency; a
+    /// busy worker keeps whole batches.
+    pub idle_flush: bool,
 }
 
 impl AcquireConfig {
@@ -133,6 +138,7 @@ impl AcquireConfig {
             result_queue: 4,
             min_planes: 1,
             on_close: OnClose::Emit,
+            idle_flush: true,
         }
     }
 
@@ -384,7 +390,14 @@ impl Pipeline {
             last_error: Mutex::new(None),
         });
         let hold_back = config.duplicates == Duplicates::KeepSharper;
-        let worker = Worker::new(shared.clone(), stacker, config.min_planes, hold_back, sink);
+        let worker = Worker::new(
+            shared.clone(),
+            stacker,
+            config.min_planes,
+            hold_back,
+            config.idle_flush,
+            sink,
+        );
         let handle = std::thread::Builder::new()
             .name("allfocus-acquire".into())
             .spawn(move || worker.run())

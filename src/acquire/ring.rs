@@ -275,6 +275,11 @@ impl Ring {
         queued
     }
 
+    /// Whether no item waits for the worker.
+    pub fn is_empty(&self) -> bool {
+        self.lock().queue.is_empty()
+    }
+
     /// The worker's next item, waiting for one; `None` once closing and
     /// drained.
     pub fn next(&self) -> Option<Item> {

@@ -84,6 +84,7 @@ pub(crate) struct Worker {
     min_planes: usize,
     /// Hold each frame back by one ([`super::Duplicates::KeepSharper`]).
     hold_back: bool,
+    idle_flush: bool,
     sink: Sink,
     current: Option<Current>,
     /// A result whose buffers the next finish reuses.
@@ -107,6 +108,7 @@ impl Worker {
         stacker: Stacker,
         min_planes: usize,
         hold_back: bool,
+        idle_flush: bool,
         sink: Sink,
     ) -> Self {
         Worker {
@@ -114,6 +116,7 @@ impl Worker {
             stacker,
             min_planes,
             hold_back,
+            idle_flush,
             sink,
             current: None,
             spare: None,
@@ -123,7 +126,15 @@ impl Worker {
     /// Runs until the pipeline closes and the ring is drained.
     pub fn run(mut self) {
         let _guard = AliveGuard(self.shared.clone());
-        while let Some(item) = self.shared.ring.next() {
+        loop {
+            // Idle: work off the stacker's batch now rather than at the
+            // sweep's end, where it would add to the latency.
+            if self.idle_flush && self.shared.ring.is_empty() {
+                self.stacker.flush();
+            }
+            let Some(item) = self.shared.ring.next() else {
+                break;
+            };
             match item {
                 Item::Frame(slot) => self.on_frame(slot),
                 Item::End {

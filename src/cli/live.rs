@@ -106,6 +106,10 @@ pub struct LiveArgs {
     /// Bisection steps of --find-max-fps.
     #[arg(long, default_value_t = 5)]
     pub refine: usize,
+    /// Keep the stacker's batches whole even when the worker is idle (by
+    /// default it works them off between frames, for latency).
+    #[arg(long)]
+    pub no_idle_flush: bool,
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
@@ -146,6 +150,7 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
         ring_frames: args.ring,
         snapshots: args.snapshots.clone(),
         snapshot_every_s: args.snapshot_every,
+        idle_flush: !args.no_idle_flush,
         ..LiveOptions::default()
     };
     if args.find_max_fps {

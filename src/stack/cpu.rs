@@ -520,8 +520,12 @@ impl<L: Lane, P: Pix> Band<L, P> {
                 }
                 // The same steps as `finalize_pixel`, each in a loop of its own
                 // so that every one vectorises.
-                let ln = |v: &[u32; BLOCK]| v.map(|v| fast_ln(v as f32));
-                let (ln_l, ln_c, ln_r) = (ln(&l), ln(&iqm), ln(&r));
+                let (mut ln_l, mut ln_c, mut ln_r) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
+                for i in 0..BLOCK {
+                    ln_l[i] = fast_ln(l[i] as f32);
+                    ln_c[i] = fast_ln(iqm[i] as f32);
+                    ln_r[i] = fast_ln(r[i] as f32);
+                }
                 let mut offset = [0f32; BLOCK];
                 for i in 0..BLOCK {
                     let logs = [ln_l[i], ln_c[i], ln_r[i]];
@@ -973,6 +977,16 @@ fn copy_rgb(data: &[u8], w: usize) -> impl Fn(&mut [u8], &mut [u32], usize) + Sy
 }
 
 impl SweepEngine for CpuStacker {
+    fn flush(&mut self) {
+        match &mut self.inner {
+            Inner::Gray8Narrow(e) => e.flush(),
+            Inner::Gray8Wide(e) => e.flush(),
+            Inner::Gray16(e) => e.flush(),
+            Inner::Rgb8Narrow(e) => e.flush(),
+            Inner::Rgb8Wide(e) => e.flush(),
+        }
+    }
+
     fn push(&mut self, frame: FrameView<'_>, plane: u32, nb: Neighbour) -> Result<()> {
         let w = self.config.width as usize;
         match (&mut self.inner, frame.pixels()) {

@@ -336,6 +336,9 @@ pub(crate) trait SweepEngine: Send {
         *out = self.finish(planes_pushed)?;
         Ok(())
     }
+    /// Processes the frames an engine holds back for batching; a no-op where
+    /// nothing is held back.
+    fn flush(&mut self) {}
 }
 
 /// The streaming stacker, on either backend.
@@ -472,6 +475,16 @@ impl Stacker {
         self.pushed_count += 1;
         self.last_plane = Some(plane);
         Ok(())
+    }
+
+    /// Processes now the frames the engine holds for batching (the CPU
+    /// backend works on up to [`cpu::BATCH`] frames at a time), so that
+    /// [`Stacker::finish`] has only the finalisation left. A real-time loop
+    /// calls it when it has nothing else to do: it lowers the latency after
+    /// a sweep's last frame at the price of smaller batches. The results do
+    /// not change.
+    pub fn flush(&mut self) {
+        self.engine.flush();
     }
 
     /// Ends the sweep: returns its result and resets the state (keeping every
