@@ -33,132 +33,58 @@ use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 /// Frames processed together; bounds the engine's frame memory.
 pub const BATCH: usize = 8;
 
-/// An accumulator lane: u16 or u32, with its packed key and its sum type.
-trait Lane: Copy + Default + Send + Sync + PartialEq + 'static {
-    type Key: Copy + Default + Ord + Send + Sync;
-    type Sum: Copy + Default + Send + Sync + std::ops::Add<Output = Self::Sum>;
+/// An accumulator lane: u16 or u32.
+trait Lane: Copy + Default + Send + Sync + PartialEq + PartialOrd + 'static {
+    /// All ones: "not seen" for the neighbour values, and the true mask.
     const UNKNOWN: Self;
+    const BITS: u32;
     fn from_u32(v: u32) -> Self;
     fn to_u32(self) -> u32;
     fn wadd(self, o: Self) -> Self;
     fn wsub(self, o: Self) -> Self;
-    fn key(self, inv_plane: u16) -> Self::Key;
-    fn key_iqm(k: Self::Key) -> u32;
-    fn key_inv(k: Self::Key) -> u16;
-    fn sum_of(self) -> Self::Sum;
-    fn sum_u64(s: Self::Sum) -> u64;
     fn and(self, o: Self) -> Self;
     fn or(self, o: Self) -> Self;
     fn not(self) -> Self;
 }
 
-impl Lane for u16 {
-    type Key = u32;
-    type Sum = u32;
-    const UNKNOWN: Self = u16::MAX;
-    #[inline(always)]
-    fn from_u32(v: u32) -> Self {
-        v as u16
-    }
-    #[inline(always)]
-    fn to_u32(self) -> u32 {
-        self as u32
-    }
-    #[inline(always)]
-    fn wadd(self, o: Self) -> Self {
-        self.wrapping_add(o)
-    }
-    #[inline(always)]
-    fn wsub(self, o: Self) -> Self {
-        self.wrapping_sub(o)
-    }
-    #[inline(always)]
-    fn key(self, inv_plane: u16) -> u32 {
-        (self as u32) << 16 | inv_plane as u32
-    }
-    #[inline(always)]
-    fn key_iqm(k: u32) -> u32 {
-        k >> 16
-    }
-    #[inline(always)]
-    fn key_inv(k: u32) -> u16 {
-        k as u16
-    }
-    #[inline(always)]
-    fn sum_of(self) -> u32 {
-        self as u32
-    }
-    #[inline(always)]
-    fn sum_u64(s: u32) -> u64 {
-        s as u64
-    }
-    #[inline(always)]
-    fn and(self, o: Self) -> Self {
-        self & o
-    }
-    #[inline(always)]
-    fn or(self, o: Self) -> Self {
-        self | o
-    }
-    #[inline(always)]
-    fn not(self) -> Self {
-        !self
-    }
+macro_rules! lane {
+    ($t:ty) => {
+        impl Lane for $t {
+            const UNKNOWN: Self = <$t>::MAX;
+            const BITS: u32 = <$t>::BITS;
+            #[inline(always)]
+            fn from_u32(v: u32) -> Self {
+                v as $t
+            }
+            #[inline(always)]
+            fn to_u32(self) -> u32 {
+                self as u32
+            }
+            #[inline(always)]
+            fn wadd(self, o: Self) -> Self {
+                self.wrapping_add(o)
+            }
+            #[inline(always)]
+            fn wsub(self, o: Self) -> Self {
+                self.wrapping_sub(o)
+            }
+            #[inline(always)]
+            fn and(self, o: Self) -> Self {
+                self & o
+            }
+            #[inline(always)]
+            fn or(self, o: Self) -> Self {
+                self | o
+            }
+            #[inline(always)]
+            fn not(self) -> Self {
+                !self
+            }
+        }
+    };
 }
-
-impl Lane for u32 {
-    type Key = u64;
-    type Sum = u64;
-    const UNKNOWN: Self = u32::MAX;
-    #[inline(always)]
-    fn from_u32(v: u32) -> Self {
-        v
-    }
-    #[inline(always)]
-    fn to_u32(self) -> u32 {
-        self
-    }
-    #[inline(always)]
-    fn wadd(self, o: Self) -> Self {
-        self.wrapping_add(o)
-    }
-    #[inline(always)]
-    fn wsub(self, o: Self) -> Self {
-        self.wrapping_sub(o)
-    }
-    #[inline(always)]
-    fn key(self, inv_plane: u16) -> u64 {
-        (self as u64) << 16 | inv_plane as u64
-    }
-    #[inline(always)]
-    fn key_iqm(k: u64) -> u32 {
-        (k >> 16) as u32
-    }
-    #[inline(always)]
-    fn key_inv(k: u64) -> u16 {
-        k as u16
-    }
-    #[inline(always)]
-    fn sum_of(self) -> u64 {
-        self as u64
-    }
-    #[inline(always)]
-    fn sum_u64(s: u64) -> u64 {
-        s
-    }
-    #[inline(always)]
-    fn and(self, o: Self) -> Self {
-        self & o
-    }
-    #[inline(always)]
-    fn or(self, o: Self) -> Self {
-        self | o
-    }
-    #[inline(always)]
-    fn not(self) -> Self {
-        !self
-    }
-}
+lane!(u16);
+lane!(u32);
 
 /// A focus sample: u8 (grey or luma) or u16.
 trait Sample: Copy + Default + Send + Sync + 'static {
@@ -293,12 +219,16 @@ struct Band<L: Lane, P: Pix> {
     /// Image rows [y0, y1) owned by the band; state rows are `wp` wide.
     y0: usize,
     y1: usize,
-    key: Vec<L::Key>,
+    /// The best focus value so far and its plane (k*).
+    best: Vec<L>,
+    plane: Vec<L>,
     aif: Vec<P>,
     left: Vec<L>,
     right: Vec<L>,
     prev: Vec<L>,
-    sum: Vec<L::Sum>,
+    /// The focus sum over the sweep, `sum_hi · 2^BITS + sum_lo`.
+    sum_lo: Vec<L>,
+    sum_hi: Vec<L>,
     /// Per batch slot: a ring of the 2a+1 D rows around the current row.
     ring: Vec<Vec<L>>,
     /// Per batch slot: the running vertical area sum of the current row,
@@ -314,12 +244,14 @@ impl<L: Lane, P: Pix> Band<L, P> {
         Band {
             y0,
             y1,
-            key: vec![L::Key::default(); n],
+            best: vec![L::default(); n],
+            plane: vec![L::UNKNOWN; n],
             aif: vec![P::default(); n],
             left: vec![L::UNKNOWN; n],
             right: vec![L::UNKNOWN; n],
             prev: vec![L::default(); n],
-            sum: vec![L::Sum::default(); n],
+            sum_lo: vec![L::default(); n],
+            sum_hi: vec![L::default(); n],
             ring: (0..BATCH)
                 .map(|_| vec![L::default(); (2 * g.a + 1) * g.wp])
                 .collect(),
@@ -331,8 +263,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
     }
 
     fn reset(&mut self) {
-        self.key.iter_mut().for_each(|k| *k = L::Key::default());
-        self.sum.iter_mut().for_each(|s| *s = L::Sum::default());
+        self.best.fill(L::default());
+        self.plane.fill(L::UNKNOWN);
+        self.sum_lo.fill(L::default());
+        self.sum_hi.fill(L::default());
     }
 
     /// [`Band::process`] compiled for the vector extension the CPU has.
@@ -370,7 +304,6 @@ impl<L: Lane, P: Pix> Band<L, P> {
             for (s, slot) in slots.iter().enumerate() {
                 let o = (y - self.y0) * wp;
                 let row = &slot.samples[y * g.pw() + g.r..];
-                let inv = (0xFFFF - slot.plane) as u16;
                 let iqm_row = &mut self.iqm;
                 if slot.map.is_empty() {
                     let (ring, vsum) = (&mut self.ring[s], &mut self.vsum[s]);
@@ -434,14 +367,16 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         iqm,
                         &src,
                         StateBlock {
-                            key: block_mut(&mut self.key, at),
+                            best: block_mut(&mut self.best, at),
+                            plane: block_mut(&mut self.plane, at),
                             aif: block_mut(&mut self.aif, at),
                             left: block_mut(&mut self.left, at),
                             right: block_mut(&mut self.right, at),
                             prev: block_mut(&mut self.prev, at),
-                            sum: block_mut(&mut self.sum, at),
+                            sum_lo: block_mut(&mut self.sum_lo, at),
+                            sum_hi: block_mut(&mut self.sum_hi, at),
                         },
-                        inv,
+                        slot.plane,
                         slot.nb,
                     );
                 }
@@ -505,17 +440,19 @@ impl<L: Lane, P: Pix> Band<L, P> {
         for y in 0..self.y1 - self.y0 {
             for x0 in (0..g.wp).step_by(BLOCK) {
                 let at = y * g.wp + x0;
-                let key: &[L::Key; BLOCK] = block(&self.key, at);
+                let best: &[L; BLOCK] = block(&self.best, at);
+                let best_plane: &[L; BLOCK] = block(&self.plane, at);
                 let left: &[L; BLOCK] = block(&self.left, at);
                 let right: &[L; BLOCK] = block(&self.right, at);
-                let sum: &[L::Sum; BLOCK] = block(&self.sum, at);
+                let sum_lo: &[L; BLOCK] = block(&self.sum_lo, at);
+                let sum_hi: &[L; BLOCK] = block(&self.sum_hi, at);
                 let (mut plane, mut iqm) = ([0u32; BLOCK], [0u32; BLOCK]);
                 let (mut l, mut r, mut s) = ([0u32; BLOCK], [0u32; BLOCK], [0f32; BLOCK]);
                 for i in 0..BLOCK {
-                    plane[i] = 0xFFFF - L::key_inv(key[i]) as u32;
-                    iqm[i] = L::key_iqm(key[i]);
+                    plane[i] = best_plane[i].to_u32();
+                    iqm[i] = best[i].to_u32();
                     (l[i], r[i]) = (un(left[i]), un(right[i]));
-                    let sum = L::sum_u64(sum[i]);
+                    let sum = (sum_hi[i].to_u32() as u64) << L::BITS | sum_lo[i].to_u32() as u64;
                     s[i] = (sum >> 32) as u32 as f32 * 4294967296.0 + sum as u32 as f32;
                 }
                 // The same steps as `finalize_pixel`, each in a loop of its own
@@ -818,12 +755,14 @@ impl Pix for u32 {
 
 /// One block of the sweep state.
 struct StateBlock<'a, L: Lane, P> {
-    key: &'a mut [L::Key; BLOCK],
+    best: &'a mut [L; BLOCK],
+    plane: &'a mut [L; BLOCK],
     aif: &'a mut [P; BLOCK],
     left: &'a mut [L; BLOCK],
     right: &'a mut [L; BLOCK],
     prev: &'a mut [L; BLOCK],
-    sum: &'a mut [L::Sum; BLOCK],
+    sum_lo: &'a mut [L; BLOCK],
+    sum_hi: &'a mut [L; BLOCK],
 }
 
 /// `if m { a } else { b }` for lanes, with `m` all ones or all zeros.
@@ -833,67 +772,73 @@ fn pick<L: Lane>(m: L, a: L, b: L) -> L {
 }
 
 /// The running max-focus selection over one block, branch-free (the CPU twin
-/// of `select.wgsl`): the packed key `IQM << 16 | (0xFFFF − k)` makes "greater,
-/// lowest plane wins ties" one comparison. It also keeps the focus values
-/// beside the best plane (`left` at k*−1, `right` at k*+1) when frames arrive
-/// in plane order, and the running focus sum for the confidence.
+/// of `select.wgsl`): frame k wins where `IQM > best`, or `IQM = best` and
+/// `k < k*` (lowest plane wins ties, so the order of pushes does not matter).
+/// It also keeps the focus values beside the best plane (`left` at k*−1,
+/// `right` at k*+1) when frames arrive in plane order, and the running focus
+/// sum for the confidence. Everything but the AIF runs in one lane width,
+/// which is what lets the loop vectorise as one.
 #[inline(always)]
 fn select_block<L: Lane, P: Pix>(
     iqm: &[L; BLOCK],
     src: &[P; BLOCK],
     st: StateBlock<'_, L, P>,
-    inv: u16,
+    plane: u32,
     nb: Neighbour,
 ) {
     let (ones, zero) = (L::UNKNOWN, L::default());
+    let mask = |b: bool| if b { ones } else { zero };
+    let k = L::from_u32(plane);
     // The best plane before this frame was the previous frame's (k ∓ 1).
     let was_best = match nb {
-        Neighbour::Below => inv.wrapping_add(1),
-        Neighbour::Above => inv.wrapping_sub(1),
-        Neighbour::None => 0,
+        Neighbour::Below => L::from_u32(plane.wrapping_sub(1)),
+        Neighbour::Above => L::from_u32(plane.wrapping_add(1)),
+        Neighbour::None => ones,
     };
+    // The block is worked on in local copies: they cannot alias, so the loop
+    // vectorises without run-time overlap checks (8 arrays are too many).
+    let (mut best, mut best_plane) = (*st.best, *st.plane);
+    let (mut sum_lo, mut sum_hi) = (*st.sum_lo, *st.sum_hi);
+    // `towards_prev` is the neighbour the previous frame was; `towards_this`
+    // the one this frame becomes while the best plane stays the previous one.
+    let (mut towards_prev, mut towards_this) = if nb == Neighbour::Above {
+        (*st.right, *st.left)
+    } else {
+        (*st.left, *st.right)
+    };
+    let in_order = nb != Neighbour::None;
+    let before = if in_order { *st.prev } else { [ones; BLOCK] };
     for i in 0..BLOCK {
-        st.key[i] = iqm[i].key(inv).max(st.key[i]);
+        let v = iqm[i];
+        let b = mask((v > best[i]) | ((v == best[i]) & (k < best_plane[i])));
+        best[i] = pick(b, v, best[i]);
+        best_plane[i] = pick(b, k, best_plane[i]);
+        // The sum's low half wraps exactly when it becomes smaller than `v`.
+        let lo = sum_lo[i].wadd(v);
+        sum_hi[i] = sum_hi[i].wsub(mask(lo < v));
+        sum_lo[i] = lo;
+        // A new best has not seen its other side yet; out of order, no
+        // neighbour is known.
+        let prev_best = mask(in_order & (best_plane[i] == was_best));
+        towards_prev[i] = pick(b, before[i], towards_prev[i]);
+        towards_this[i] = pick(b, ones, pick(prev_best, v, towards_this[i]));
     }
-    // After the update, "this frame is the new best" is `key == new` (planes
-    // are unique within a sweep), and where it is not, the key is the old one:
-    // each loop below re-derives what it needs instead of keeping masks, and
-    // each works in one lane width, which is what lets it vectorise.
-    let better = |i: usize| st.key[i] == iqm[i].key(inv);
+    (*st.best, *st.plane) = (best, best_plane);
+    (*st.sum_lo, *st.sum_hi) = (sum_lo, sum_hi);
+    if nb == Neighbour::Above {
+        (*st.right, *st.left) = (towards_prev, towards_this);
+    } else {
+        (*st.left, *st.right) = (towards_prev, towards_this);
+    }
+    // After the update, "this frame is the new best" is `plane == k` (planes
+    // are unique within a sweep); a loop of its own, as the AIF's width may
+    // differ from the lanes'.
+    let mut aif = *st.aif;
     for i in 0..BLOCK {
-        let m = if better(i) { u32::MAX } else { 0 };
-        st.aif[i] = P::blend(m, src[i], st.aif[i]);
+        let m = if best_plane[i] == k { u32::MAX } else { 0 };
+        aif[i] = P::blend(m, src[i], aif[i]);
     }
-    for i in 0..BLOCK {
-        st.sum[i] = st.sum[i] + iqm[i].sum_of();
-    }
-    let mask = |b: bool| if b { ones } else { zero };
-    match nb {
-        Neighbour::None => {
-            for i in 0..BLOCK {
-                let b = mask(st.key[i] == iqm[i].key(inv));
-                st.left[i] = pick(b, ones, st.left[i]);
-                st.right[i] = pick(b, ones, st.right[i]);
-            }
-        }
-        // `towards_prev` is the neighbour the previous frame was; `towards_this`
-        // the one this frame becomes while the best plane stays the previous one.
-        Neighbour::Below | Neighbour::Above => {
-            let (towards_prev, towards_this) = if nb == Neighbour::Below {
-                (&mut *st.left, &mut *st.right)
-            } else {
-                (&mut *st.right, &mut *st.left)
-            };
-            for i in 0..BLOCK {
-                let k = st.key[i];
-                let b = mask(k == iqm[i].key(inv));
-                let prev_best = mask(L::key_inv(k) == was_best);
-                towards_prev[i] = pick(b, st.prev[i], towards_prev[i]);
-                // A new best has not seen its other side yet.
-                towards_this[i] = pick(b, ones, pick(prev_best, iqm[i], towards_this[i]));
-            }
-        }
-    }
+    *st.aif = aif;
     *st.prev = *iqm;
 }
 
