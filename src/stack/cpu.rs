@@ -9,9 +9,10 @@
 //!   (paper A Eq. 1, inner sums) is computed row by row in register blocks that
 //!   autovectorise, the (2a+1)² area sum is separable (a running vertical sum
 //!   over a ring of D rows, then a direct horizontal sum).
-//! - The running max-focus selection is branch-free over a packed key
-//!   `IQM << 16 | (0xFFFF − k)`, so "greater, lowest plane wins ties" is one
-//!   unsigned comparison, split into loops of one lane width each.
+//! - The running max-focus selection is branch-free over the best value and
+//!   its plane ("greater, or equal on a lower plane" wins), all in one lane
+//!   width and on local copies of the state block, which is what lets LLVM
+//!   vectorise it as one loop; only the AIF blend has a loop of its own.
 //!
 //! Lanes are u16 whenever the largest possible IQM fits (8-bit input with the
 //! paper's radii), u32 otherwise; the state is O(1) per pixel.
