@@ -130,7 +130,7 @@ struct Slot<S> {
 /// Width of the register blocks every row loop works in. Rows are padded to
 /// a multiple of it, so no loop has a scalar tail; padded columns hold values
 /// that are computed but never output.
-const BLOCK: usize = 32;
+const BLOCK: usize = 64;
 
 /// The geometry every band shares.
 #[derive(Clone, Copy)]
