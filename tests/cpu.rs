@@ -47,6 +47,19 @@ fn iqm_by_hand() {
 }
 
 #[test]
+fn height_without_division_is_exact() {
+    use allfocus::stack::{height_by_scale, height_of};
+    for n in [
+        1u32, 2, 3, 7, 30, 60, 90, 180, 255, 256, 257, 1000, 4097, 65534, 65535,
+    ] {
+        let scale = 256.0 / n as f64;
+        for k in 0..n {
+            assert_eq!(height_by_scale(k, scale), height_of(k, n), "k {k}, N {n}");
+        }
+    }
+}
+
+#[test]
 fn ties_pick_the_lowest_plane() {
     // Three identical textured planes: every pixel ties, k* = 0 everywhere.
     let tex: Vec<u8> = (0..64).map(|i| (i * 37 % 251) as u8).collect();

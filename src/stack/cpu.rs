@@ -24,8 +24,8 @@
 use rayon::prelude::*;
 
 use super::{
-    depth_and_confidence, fast_ln, peak_offset_from_logs, refined_offset, Neighbour, StackConfig,
-    StackResult, SweepEngine, SweepParams, UNKNOWN,
+    depth_and_confidence, fast_ln, height_by_scale, peak_offset_from_logs, refined_offset,
+    Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
 };
 use crate::error::Result;
 use crate::focus::{measure_map, FocusMeasure, FocusParams};
@@ -393,17 +393,17 @@ impl<L: Lane, P: Pix> Band<L, P> {
         simd: Simd,
         g: Geometry,
         p: &SweepParams,
-        heights: &[u8],
+        scale: f64,
         o: &mut OutputsMut<'_, P>,
     ) {
         match simd {
-            Simd::Baseline => self.finalize(g, p, heights, o),
+            Simd::Baseline => self.finalize(g, p, scale, o),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `Simd::Avx2` is only detected on CPUs that report AVX2.
-            Simd::Avx2 => unsafe { self.finalize_avx2(g, p, heights, o) },
+            Simd::Avx2 => unsafe { self.finalize_avx2(g, p, scale, o) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `Simd::Avx512` is only detected on CPUs that report AVX-512 F and BW.
-            Simd::Avx512 => unsafe { self.finalize_avx512(g, p, heights, o) },
+            Simd::Avx512 => unsafe { self.finalize_avx512(g, p, scale, o) },
         }
     }
 
@@ -413,10 +413,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
         &self,
         g: Geometry,
         p: &SweepParams,
-        heights: &[u8],
+        scale: f64,
         o: &mut OutputsMut<'_, P>,
     ) {
-        self.finalize(g, p, heights, o)
+        self.finalize(g, p, scale, o)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -425,68 +425,102 @@ impl<L: Lane, P: Pix> Band<L, P> {
         &self,
         g: Geometry,
         p: &SweepParams,
-        heights: &[u8],
+        scale: f64,
         o: &mut OutputsMut<'_, P>,
     ) {
-        self.finalize(g, p, heights, o)
+        self.finalize(g, p, scale, o)
     }
 
     /// Finalises the band's pixels ([`super::finalize_pixel`]) into `o`, the band's
     /// rows of the outputs, one register block at a time: the float work
     /// (three logarithms and the divisions) runs in vector lanes.
     #[inline(always)]
-    fn finalize(&self, g: Geometry, p: &SweepParams, heights: &[u8], o: &mut OutputsMut<'_, P>) {
-        let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
-        let last = heights.len() - 1;
+    fn finalize(&self, g: Geometry, p: &SweepParams, scale: f64, o: &mut OutputsMut<'_, P>) {
         for y in 0..self.y1 - self.y0 {
             for x0 in (0..g.wp).step_by(BLOCK) {
                 let at = y * g.wp + x0;
-                let best: &[L; BLOCK] = block(&self.best, at);
-                let best_plane: &[L; BLOCK] = block(&self.plane, at);
-                let left: &[L; BLOCK] = block(&self.left, at);
-                let right: &[L; BLOCK] = block(&self.right, at);
-                let sum_lo: &[L; BLOCK] = block(&self.sum_lo, at);
-                let sum_hi: &[L; BLOCK] = block(&self.sum_hi, at);
-                let (mut plane, mut iqm) = ([0u32; BLOCK], [0u32; BLOCK]);
-                let (mut l, mut r, mut s) = ([0u32; BLOCK], [0u32; BLOCK], [0f32; BLOCK]);
-                for i in 0..BLOCK {
-                    plane[i] = best_plane[i].to_u32();
-                    iqm[i] = best[i].to_u32();
-                    (l[i], r[i]) = (un(left[i]), un(right[i]));
-                    let sum = (sum_hi[i].to_u32() as u64) << L::BITS | sum_lo[i].to_u32() as u64;
-                    s[i] = (sum >> 32) as u32 as f32 * 4294967296.0 + sum as u32 as f32;
+                let state = FinalState {
+                    best: block(&self.best, at),
+                    plane: block(&self.plane, at),
+                    left: block(&self.left, at),
+                    right: block(&self.right, at),
+                    sum_lo: block(&self.sum_lo, at),
+                    sum_hi: block(&self.sum_hi, at),
+                };
+                let (n, i0) = (BLOCK.min(g.w - x0.min(g.w)), y * g.w + x0);
+                if n == BLOCK {
+                    // Straight into the outputs.
+                    finalize_block(
+                        p,
+                        scale,
+                        &state,
+                        FinalBlock {
+                            index: block_mut(o.index, i0),
+                            height: block_mut(o.height, i0),
+                            peak: block_mut(o.peak, i0),
+                            depth: block_mut(o.depth, i0),
+                            confidence: block_mut(o.confidence, i0),
+                        },
+                    );
+                } else {
+                    // The row's last, partial block, through scratch.
+                    let (mut index, mut height, mut peak) = ([0; BLOCK], [0; BLOCK], [0; BLOCK]);
+                    let (mut depth, mut confidence) = ([0.0; BLOCK], [0.0; BLOCK]);
+                    let out = FinalBlock {
+                        index: &mut index,
+                        height: &mut height,
+                        peak: &mut peak,
+                        depth: &mut depth,
+                        confidence: &mut confidence,
+                    };
+                    finalize_block(p, scale, &state, out);
+                    o.index[i0..i0 + n].copy_from_slice(&index[..n]);
+                    o.height[i0..i0 + n].copy_from_slice(&height[..n]);
+                    o.peak[i0..i0 + n].copy_from_slice(&peak[..n]);
+                    o.depth[i0..i0 + n].copy_from_slice(&depth[..n]);
+                    o.confidence[i0..i0 + n].copy_from_slice(&confidence[..n]);
                 }
-                // The same steps as `finalize_pixel`, each in a loop of its own
-                // so that every one vectorises.
-                let (mut ln_l, mut ln_c, mut ln_r) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
-                for i in 0..BLOCK {
-                    ln_l[i] = fast_ln(l[i] as f32);
-                    ln_c[i] = fast_ln(iqm[i] as f32);
-                    ln_r[i] = fast_ln(r[i] as f32);
-                }
-                let mut offset = [0f32; BLOCK];
-                for i in 0..BLOCK {
-                    let logs = [ln_l[i], ln_c[i], ln_r[i]];
-                    let o = peak_offset_from_logs(l[i], iqm[i], r[i], logs);
-                    offset[i] = refined_offset(p, plane[i], l[i], r[i], o);
-                }
-                let (mut depth, mut confidence) = ([0f32; BLOCK], [0f32; BLOCK]);
-                for i in 0..BLOCK {
-                    (depth[i], confidence[i]) =
-                        depth_and_confidence(p, plane[i], iqm[i], offset[i], s[i]);
-                }
-                let n = BLOCK.min(g.w - x0.min(g.w));
-                let i0 = y * g.w + x0;
-                for i in 0..n {
-                    o.index[i0 + i] = plane[i] as u16;
-                    o.height[i0 + i] = heights[(plane[i] as usize).min(last)];
-                }
-                o.peak[i0..i0 + n].copy_from_slice(&iqm[..n]);
-                o.depth[i0..i0 + n].copy_from_slice(&depth[..n]);
-                o.confidence[i0..i0 + n].copy_from_slice(&confidence[..n]);
             }
             o.aif[y * g.w..(y + 1) * g.w].copy_from_slice(&self.aif[y * g.wp..y * g.wp + g.w]);
         }
+    }
+}
+
+/// One block of the state [`finalize_block`] reads.
+struct FinalState<'a, L> {
+    best: &'a [L; BLOCK],
+    plane: &'a [L; BLOCK],
+    left: &'a [L; BLOCK],
+    right: &'a [L; BLOCK],
+    sum_lo: &'a [L; BLOCK],
+    sum_hi: &'a [L; BLOCK],
+}
+
+/// One block of the outputs [`finalize_block`] writes.
+struct FinalBlock<'a> {
+    index: &'a mut [u16; BLOCK],
+    height: &'a mut [u8; BLOCK],
+    peak: &'a mut [u32; BLOCK],
+    depth: &'a mut [f32; BLOCK],
+    confidence: &'a mut [f32; BLOCK],
+}
+
+/// [`super::finalize_pixel`] over one block: the same steps, in one loop
+/// over the lanes with no scratch to clear, so that it vectorises whole.
+#[inline(always)]
+fn finalize_block<L: Lane>(p: &SweepParams, scale: f64, st: &FinalState<'_, L>, o: FinalBlock<'_>) {
+    let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
+    for i in 0..BLOCK {
+        let (plane, iqm) = (st.plane[i].to_u32(), st.best[i].to_u32());
+        let (l, r) = (un(st.left[i]), un(st.right[i]));
+        let sum = (st.sum_hi[i].to_u32() as u64) << L::BITS | st.sum_lo[i].to_u32() as u64;
+        let sum = (sum >> 32) as u32 as f32 * 4294967296.0 + sum as u32 as f32;
+        let logs = [fast_ln(l as f32), fast_ln(iqm as f32), fast_ln(r as f32)];
+        let offset = refined_offset(p, plane, l, r, peak_offset_from_logs(l, iqm, r, logs));
+        (o.depth[i], o.confidence[i]) = depth_and_confidence(p, plane, iqm, offset, sum);
+        o.index[i] = plane as u16;
+        o.height[i] = height_by_scale(plane, scale);
+        o.peak[i] = iqm;
     }
 }
 
@@ -611,13 +645,10 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                 rest = tail;
             }
         }
-        // HEIGHT by table: a u32 division per pixel would not vectorise.
-        let heights: Vec<u8> = (0..p.planes)
-            .map(|k| super::height_of(k, p.planes))
-            .collect();
         let (g, simd) = (self.g, self.simd);
+        let scale = 256.0 / p.planes as f64;
         self.bands.par_iter_mut().zip(parts).for_each(|(b, mut o)| {
-            b.finalize_dispatch(simd, g, p, &heights, &mut o);
+            b.finalize_dispatch(simd, g, p, scale, &mut o);
             b.reset();
         });
     }

@@ -171,6 +171,15 @@ pub fn height_of(plane: u32, planes: u32) -> u8 {
     ((256 * plane) / planes) as u8
 }
 
+/// [`height_of`] without an integer division, for vector loops: `scale` is
+/// `256 / N` in f64. Exact for every k < N ≤ 65535: `256k/N` is either an
+/// integer m (the product is then within m·2⁻⁵² of it, below the 10⁻⁹
+/// nudge) or at least 1/N ≥ 1.5·10⁻⁵ below the next one.
+#[inline(always)]
+pub fn height_by_scale(plane: u32, scale: f64) -> u8 {
+    (plane as f64 * scale + 1e-9) as u8
+}
+
 /// Natural logarithm of a positive, normal f32, by its exponent and the
 /// series `ln m = 2·atanh((m−1)/(m+1))` on the mantissa m ∈ [1, 2) (absolute
 /// error below 2·10⁻⁶). Hand-written rather than `f32::ln` because libm's call
