@@ -103,7 +103,8 @@ fn sharpest_plane_wins_and_height_follows_eq1() {
 
 fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
     (
-        1u32..40,
+        // Past two 64-lane register blocks, so rows have whole and partial blocks.
+        1u32..150,
         1u32..30,
         1usize..12,
         prop_oneof![
@@ -112,7 +113,8 @@ fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
             Just(PixelFormat::Rgb8)
         ],
         1u32..4,
-        0u32..4,
+        // Windows 1..17 wide: the direct and the power-of-two area sums.
+        0u32..9,
         0u8..3,
         any::<u64>(),
     )

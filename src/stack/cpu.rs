@@ -200,15 +200,58 @@ fn disp_block_r<S: Sample, L: Lane, const R: usize>(rows: &[&[S]], x0: usize) ->
 }
 
 /// The horizontal half of the separable area sum: `out[x] = Σ_{j ≤ 2a} v[x + j]`,
-/// one register block at a time.
+/// one register block at a time. Wide windows (2a + 1 ≥ 9, the default a = 7)
+/// are summed from power-of-two partial sums in `scratch` (log₂ passes
+/// instead of 2a), narrow ones directly. `v` is `out.len() + 2a` long.
 #[inline(always)]
-fn area_sum_row<L: Lane>(v: &[L], a: usize, out: &mut [L]) {
-    for x0 in (0..out.len()).step_by(BLOCK) {
-        let mut acc: [L; BLOCK] = *block(v, x0);
-        for j in 1..=2 * a {
-            let t: &[L; BLOCK] = block(v, x0 + j);
+fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L]) {
+    let window = 2 * a + 1;
+    if window < 9 {
+        for x0 in (0..out.len()).step_by(BLOCK) {
+            let mut acc: [L; BLOCK] = *block(v, x0);
+            for j in 1..window {
+                let t: &[L; BLOCK] = block(v, x0 + j);
+                for i in 0..BLOCK {
+                    acc[i] = acc[i].wadd(t[i]);
+                }
+            }
+            *block_mut(out, x0) = acc;
+        }
+        return;
+    }
+    // scratch[j][x] = Σ_{i < 2^(j+1)} v[x + i], for x + 2^(j+1) ≤ v.len(),
+    // computed over whole blocks (the rows are long enough for the last one).
+    let levels = window.ilog2() as usize;
+    let (n, len) = (out.len(), v.len());
+    debug_assert_eq!(len, n + 2 * a);
+    for j in 0..levels {
+        let half = 1 << j;
+        let (done, rest) = scratch.split_at_mut(j);
+        let prev: &[L] = if j == 0 { v } else { &done[j - 1] };
+        let cur = &mut rest[0];
+        let valid = len + 1 - 2 * half;
+        let whole = valid / BLOCK * BLOCK;
+        for x0 in (0..whole).step_by(BLOCK) {
+            let (p, q): (&[L; BLOCK], &[L; BLOCK]) = (block(prev, x0), block(prev, x0 + half));
+            let c: &mut [L; BLOCK] = block_mut(cur, x0);
             for i in 0..BLOCK {
-                acc[i] = acc[i].wadd(t[i]);
+                c[i] = p[i].wadd(q[i]);
+            }
+        }
+        for x in whole..valid {
+            cur[x] = prev[x].wadd(prev[x + half]);
+        }
+    }
+    for x0 in (0..n).step_by(BLOCK) {
+        let mut acc = [L::default(); BLOCK];
+        let mut offset = 0;
+        for j in (0..=levels).rev() {
+            if window >> j & 1 == 1 {
+                let t: &[L; BLOCK] = block(if j == 0 { v } else { &scratch[j - 1] }, x0 + offset);
+                for i in 0..BLOCK {
+                    acc[i] = acc[i].wadd(t[i]);
+                }
+                offset += 1 << j;
             }
         }
         *block_mut(out, x0) = acc;
@@ -237,6 +280,8 @@ struct Band<L: Lane, P: Pix> {
     vsum: Vec<Vec<L>>,
     /// The IQM of the current row.
     iqm: Vec<L>,
+    /// Partial sums for [`area_sum_row`].
+    area_scratch: Vec<Vec<L>>,
 }
 
 impl<L: Lane, P: Pix> Band<L, P> {
@@ -260,6 +305,9 @@ impl<L: Lane, P: Pix> Band<L, P> {
                 .map(|_| vec![L::default(); g.wp + 2 * g.a])
                 .collect(),
             iqm: vec![L::default(); g.wp],
+            area_scratch: (0..(2 * g.a + 1).ilog2())
+                .map(|_| vec![L::default(); g.wp + 2 * g.a])
+                .collect(),
         }
     }
 
@@ -342,7 +390,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     vsum[a + g.w..a + g.w + a]
                         .iter_mut()
                         .for_each(|v| *v = last);
-                    area_sum_row(vsum, a, iqm_row);
+                    area_sum_row(vsum, a, &mut self.area_scratch, iqm_row);
                 } else {
                     // A measure computed ahead into a map (all but IQM).
                     for (o, &v) in iqm_row.iter_mut().zip(&slot.map[y * g.w..(y + 1) * g.w]) {
