@@ -643,23 +643,30 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         if self.measure != FocusMeasure::Iqm {
             measure_map(frame, self.measure, &self.focus, &mut slot.map);
         }
-        let mut rgb_rows: Vec<&mut [u32]> = if slot.rgb.is_empty() {
-            (0..g.h).map(|_| <&mut [u32]>::default()).collect()
-        } else {
-            slot.rgb.chunks_mut(g.wp).collect()
+        let pad = |row: &mut [S]| {
+            let (first, last) = (row[g.r], row[g.r + g.w - 1]);
+            row[..g.r].iter_mut().for_each(|v| *v = first);
+            row[g.r + g.w..].iter_mut().for_each(|v| *v = last);
         };
-        slot.samples
-            .par_chunks_mut(g.pw())
-            .zip(rgb_rows.par_iter_mut())
-            .enumerate()
-            .with_min_len(32)
-            .for_each(|(y, (row, rgb))| {
-                let rgb_len = rgb.len().min(g.w);
-                fill(&mut row[g.r..g.r + g.w], &mut rgb[..rgb_len], y);
-                let (first, last) = (row[g.r], row[g.r + g.w - 1]);
-                row[..g.r].iter_mut().for_each(|v| *v = first);
-                row[g.r + g.w..].iter_mut().for_each(|v| *v = last);
-            });
+        if slot.rgb.is_empty() {
+            // A grey copy is memory-bound: on this thread, with no hand-over
+            // to the pool and back for every frame.
+            for (y, row) in slot.samples.chunks_mut(g.pw()).enumerate() {
+                fill(&mut row[g.r..g.r + g.w], &mut [], y);
+                pad(row);
+            }
+        } else {
+            // Luma is worth spreading over the threads.
+            slot.samples
+                .par_chunks_mut(g.pw())
+                .zip(slot.rgb.par_chunks_mut(g.wp))
+                .enumerate()
+                .with_min_len(32)
+                .for_each(|(y, (row, rgb))| {
+                    fill(&mut row[g.r..g.r + g.w], &mut rgb[..g.w], y);
+                    pad(row);
+                });
+        }
         self.filled += 1;
         if self.filled == BATCH {
             self.flush();
