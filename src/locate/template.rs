@@ -46,6 +46,34 @@ pub struct TemplateParams {
     /// needle looks alike along its own axis, so NCC places its tip worst
     /// there; the end of the glass's dark pixels pins it.
     pub refine_tip_px: f64,
+    /// Then places the tip along the axis by the edge spread of the glass's
+    /// darkening summed across a strip this many pixels either side of the
+    /// axis ([`super::refine::tip_edge_spread`], searched within
+    /// `refine_tip_px`; 0: off). The last dark pixel of a glass narrower
+    /// than a pixel moves with the glass's sub-pixel position across its
+    /// axis; the summed darkening does not.
+    #[serde(default = "default_edge_spread_half_px")]
+    pub edge_spread_half_px: u32,
+}
+
+/// The unit axis from the tip toward the glass's base.
+fn axis(layout: Layout) -> [f64; 2] {
+    match layout {
+        Layout::Horizontal => [1.0, 0.0],
+        Layout::Vertical => [0.0, 1.0],
+    }
+}
+
+/// How far off the glass's axis [`tip_edge_spread`](super::refine::tip_edge_spread)
+/// looks for it after the template's placement, pixels.
+const EDGE_SPREAD_ACROSS_PX: u32 = 3;
+
+/// How far from the given tip [`TipTemplate::capture`] looks for the glass's
+/// tip, pixels (across the axis; along it `refine_tip_px` more).
+const CAPTURE_SEARCH_PX: f64 = 10.0;
+
+fn default_edge_spread_half_px() -> u32 {
+    7
 }
 
 impl Default for TemplateParams {
@@ -59,6 +87,7 @@ impl Default for TemplateParams {
             search: None,
             layout: Layout::Horizontal,
             refine_tip_px: 6.0,
+            edge_spread_half_px: default_edge_spread_half_px(),
         }
     }
 }
@@ -94,6 +123,22 @@ impl TipTemplate {
                 "template: tip {tip_px:?} lies outside the {w}x{h} image"
             )));
         }
+        // The tip given may be a few pixels off (a guess from another sweep,
+        // the glass moved since): the template's tip is placed where this
+        // image shows it.
+        let tip_px = if params.refine_tip_px > 0.0 && params.edge_spread_half_px > 0 {
+            super::refine::tip_edge_spread(
+                &gray,
+                tip_px,
+                axis(params.layout),
+                params.refine_tip_px + CAPTURE_SEARCH_PX,
+                params.edge_spread_half_px,
+                CAPTURE_SEARCH_PX as u32,
+            )
+            .map_or(tip_px, |e| e.tip_px)
+        } else {
+            tip_px
+        };
         let side = 2 * half + 1;
         let x0 = (tip_px[0].round() as i64 - half).clamp(0, w - side);
         let y0 = (tip_px[1].round() as i64 - half).clamp(0, h - side);
@@ -164,12 +209,21 @@ pub fn locate_with_template(
         .ok_or_else(|| not_found("template: no placement in the focal images"))?;
     let mut tip_px = m.locate(template.tip_offset_px[0], template.tip_offset_px[1]);
     if params.refine_tip_px > 0.0 {
-        let u = match params.layout {
-            Layout::Horizontal => [1.0, 0.0],
-            Layout::Vertical => [0.0, 1.0],
-        };
+        let u = axis(params.layout);
         let inside = [tip_px[0] + 3.0 * u[0], tip_px[1] + 3.0 * u[1]];
         tip_px = super::refine::refine_tip(&gray, inside, u, params.refine_tip_px + 3.0);
+        if params.edge_spread_half_px > 0 {
+            if let Some(e) = super::refine::tip_edge_spread(
+                &gray,
+                tip_px,
+                u,
+                params.refine_tip_px,
+                params.edge_spread_half_px,
+                EDGE_SPREAD_ACROSS_PX,
+            ) {
+                tip_px = e.tip_px;
+            }
+        }
     }
     // Steps 4–5: Z from the partial images at (X, Y).
     let curve = focus_curve(frames, tip_px, params.window_half_px, &params.focus, geom)?;
