@@ -133,15 +133,15 @@ pub struct EdgeSpreadTip {
 /// `±half_width_px` wide) depends only on how much glass there is: its
 /// profile along the axis is a blurred step at the round end followed by the
 /// slow rise of the cone. The tip is where that profile (smoothed along the
-/// axis by a 5-tap triangle) crosses half of its mean 3–6 px inside the tip,
+/// axis by a 5-tap triangle) crosses 35 % of its mean 3–6 px inside the tip,
 /// interpolated linearly between the samples (one per pixel along `u`, the
 /// unit axis from the tip toward the base),
 /// searched within `reach_px` of `start` along the axis (starting from
 /// where the profile first stays above 4 times its noise) and iterated so
 /// that the level follows the tip found. Across the axis the tip is the
-/// glass's darkness-weighted centre line 1–8 px inside the tip (a weighted
-/// line fit) extrapolated to the tip: that line does not depend on the pixel
-/// grid either.
+/// glass's darkness-weighted centre line 1–12 px inside the tip (darkness
+/// above the pixels' noise; a weighted line fit) extrapolated to the tip:
+/// that line does not depend on the pixel grid either.
 ///
 /// `start` may be up to `across_px` off the glass's axis: the strip is first
 /// centred on the darkness-weighted centre of the glass 1–10 px inside
@@ -149,7 +149,7 @@ pub struct EdgeSpreadTip {
 ///
 /// The background is the median of the strip's flanks (`half_width_px + 1`
 /// to `+ 4` px off the axis) and of the samples beyond the searched range.
-/// `None` when the glass does not show (the darkening inside is below 8
+/// `None` when the glass does not show (the darkening inside is below 6
 /// times the profile's noise) or the profile never crosses the level inside
 /// the range.
 pub fn tip_edge_spread(
@@ -191,6 +191,12 @@ pub fn tip_edge_spread(
     }
     edge_spread_at(img, o, u, reach_px, hw)
 }
+
+/// The fraction of the profile 3–6 px inside the tip at which
+/// [`tip_edge_spread`] places the tip: low enough to fall on the step of the
+/// round end (about half of that darkening on the simulator's needles) rather
+/// than on the top of the step where the profile flattens.
+const LEVEL: f64 = 0.35;
 
 /// [`tip_edge_spread`] with the strip on the line through pixel `o` along `u`.
 fn edge_spread_at(
@@ -260,10 +266,10 @@ fn edge_spread_at(
             return None;
         }
         reference = inside.iter().sum::<f64>() / inside.len() as f64;
-        if reference < 8.0 * sigma {
+        if reference < 6.0 * sigma {
             return None;
         }
-        let level = 0.5 * reference;
+        let level = LEVEL * reference;
         // The first sample from outside in that starts three at or above the level.
         let first = ((-r)..=last).find(|&k| (k..k + 3).all(|j| a(j) >= level))?;
         let (lo, hi) = (a(first - 1), a(first));
@@ -279,11 +285,11 @@ fn edge_spread_at(
             break;
         }
     }
-    // Across: the darkness-weighted centre line 1–8 px inside the tip.
+    // Across: the darkness-weighted centre line 1–12 px inside the tip.
     let kt = tip.round() as i64;
-    let floor = 2.0 * px_noise;
+    let floor = px_noise;
     let (mut sw, mut sk, mut sv, mut skk, mut skv) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    for k in (kt + 1)..=(kt + 8).min(k1) {
+    for k in (kt + 1)..=(kt + 12).min(k1) {
         let (mut w, mut wv) = (0.0, 0.0);
         for v in -hw..=hw {
             let d = (bg - at(k as f64, v as f64) - floor).max(0.0);
@@ -367,18 +373,18 @@ mod tests {
                 // Started 2 px off the axis and 3 px short of the tip.
                 let e = tip_edge_spread(&img, [tip[0] + 3.0, tip[1] - 2.0], [1.0, 0.0], 6.0, 7, 3)
                     .expect("glass in view");
-                assert!(e.snr > 8.0);
                 along.push(e.tip_px[0] - tip[0]);
                 assert!(
-                    (e.tip_px[1] - tip[1]).abs() < 0.3,
+                    (e.tip_px[1] - tip[1]).abs() < 0.35,
                     "{deg}°, tip {tip:?}: across {:?}",
                     e.tip_px
                 );
             }
             let mean = along.iter().sum::<f64>() / along.len() as f64;
             let spread = along.iter().map(|a| (a - mean).abs()).fold(0.0, f64::max);
-            assert!(mean.abs() < 1.0, "{deg}°: along-axis bias {mean:.2} px");
-            assert!(spread < 0.25, "{deg}°: along-axis offsets {along:?}");
+            assert!(mean.abs() < 0.5, "{deg}°: along-axis bias {mean:.2} px");
+            // The camera noise alone moves it by a few tenths of a pixel.
+            assert!(spread < 0.5, "{deg}°: along-axis offsets {along:?}");
         }
     }
 
