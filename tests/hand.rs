@@ -457,18 +457,19 @@ fn full_setup_with_the_truth_double() {
 }
 
 /// The whole setup through the real locators (silhouette, background
-/// subtraction, template + partial IQM). A regression guard at what the
-/// procedure reaches today on seed 1 (x, along the needles, is the weak
-/// axis: see docs/accuracy.md); the figures (3 µm, 1 µm, 2 µm) are
-/// not yet all met.
+/// subtraction, template + edge-spread tip + partial IQM). A regression
+/// guard at what the procedure reaches today on seed 1 with a margin
+/// (docs/accuracy.md: re-projection 0.36 µm, instruction 0.35 µm, measured
+/// residual within 0.91 µm of the true one), inside the figures
+/// (3 µm, 1 µm, 2 µm).
 #[test]
 fn full_setup_with_locate() {
     let b = Bounds {
         residual_um: 2.5,
-        measured_um: 8.0,
+        measured_um: 2.0,
         direction: 0.15,
-        reprojection_um: 1.3,
-        instruction_um: 2.0,
+        reprojection_um: 0.6,
+        instruction_um: 0.7,
         jacobian: 0.10,
     };
     full_setup(&mut LocateSensor::default(), 1, b);
