@@ -460,7 +460,8 @@ fn full_setup_with_the_truth_double() {
 /// subtraction, template + edge-spread tip + partial IQM). A regression
 /// guard at what the procedure reaches today on seed 1 with a margin
 /// (docs/accuracy.md: re-projection 0.36 µm, instruction 0.35 µm, measured
-/// residual within 0.91 µm of the true one), inside the figures
+/// residual within 0.91 µm of the true one, Jacobian within 2.8 %), inside
+/// the figures
 /// (3 µm, 1 µm, 2 µm).
 #[test]
 fn full_setup_with_locate() {
@@ -470,7 +471,7 @@ fn full_setup_with_locate() {
         direction: 0.15,
         reprojection_um: 0.6,
         instruction_um: 0.7,
-        jacobian: 0.10,
+        jacobian: 0.05,
     };
     full_setup(&mut LocateSensor::default(), 1, b);
 }
