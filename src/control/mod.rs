@@ -35,6 +35,7 @@
 //! world height of the sweep's plane 0 ([`SweepData::z0_um`]), so that an
 //! adaptive SWING (paper B §5.2) does not move the controller's targets.
 
+pub mod estimate;
 pub mod pick;
 pub mod record;
 pub mod rig;
@@ -141,4 +142,7 @@ pub trait Sensor {
     fn last_aif(&self) -> Option<&Frame> {
         None
     }
+    /// The command the hand was given after the last measurement (a sensor
+    /// that tracks uses it to predict the next sweep; see [`estimate`]).
+    fn commanded(&mut self, _cmd: &Command) {}
 }

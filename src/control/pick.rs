@@ -13,7 +13,7 @@
 //! | [`State::Relatch`] | re-measures the sphere in the new sweep | seen |
 //! | [`State::PreGrasp`] | stage: tips' midpoint to the sphere's x, `r + clearance` below it in the image, tips at the sphere's z | within tolerance |
 //! | [`State::Advance`] | stage: midpoint onto the sphere's centre, so it lies between the fingers (Fig. 13c) | within tolerance |
-//! | [`State::Close`] | fine module: gap to D − 5 µm (Step 2), fed forward past the contact | delivered; gap ≈ D checks the sphere is held |
+//! | [`State::Close`] | fine module: gap to D − 5 µm (Step 2), fed forward past the contact | delivered; gap ≈ D checks the sphere is held (a gap below D − 2.5 µm in two sweeps in a row aborts) |
 //! | [`State::Lift`] | stage: up by about one diameter (capped by the sweep's top) (Fig. 13d) | within `tol_z`; a sphere left on the plate aborts |
 //! | [`State::Transport`] | stage: 100 µm in x (Step 3, Fig. 13e) | within `tol_xy` |
 //! | [`State::Lower`] | stage: down by the lift (Step 4) | within `tol_z` |
@@ -298,6 +298,9 @@ pub struct PickController {
     push_um: f64,
     /// Midpoint of the tips at the release.
     release_mid: [f64; 3],
+    /// Sweeps in a row whose measured gap says the close went past the
+    /// sphere (two abort: one sweep's tips may be off).
+    doubts: u32,
 }
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -330,6 +333,7 @@ impl PickController {
             pushes: 0,
             push_um: 0.0,
             release_mid: [0.0; 3],
+            doubts: 0,
         })
     }
 
@@ -367,6 +371,7 @@ impl PickController {
         self.entered_s = None;
         self.goal = None;
         self.lost = 0;
+        self.doubts = 0;
     }
 
     fn clip(&self, v: [f64; 3]) -> [f64; 3] {
@@ -644,6 +649,11 @@ impl PickController {
                     return cmd;
                 }
                 if gap < d - p.close_margin_um / 2.0 {
+                    // One more sweep's evidence before deciding.
+                    self.doubts += 1;
+                    if self.doubts < 2 {
+                        return Command::Hold;
+                    }
                     return self.abort(AbortReason::GraspFailed(format!(
                         "the fingers closed to {gap:.1} µm, past the {d:.1} µm sphere"
                     )));

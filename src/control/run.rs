@@ -26,6 +26,10 @@ pub struct StepRecord {
     pub sense_s: f64,
     /// Wall time of the controller's step, s.
     pub control_s: f64,
+    /// Where the objects really were (world z; simulated rigs only), for
+    /// traces that compare the measurements with the truth.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<super::SweepTruth>,
 }
 
 /// Mean and maximum.
@@ -129,6 +133,12 @@ where
         let acquire_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let obs = world(sensor.measure(&sweep)?, sweep.z0_um);
+        let truth = sweep.truth.clone().map(|mut t| {
+            for p in [&mut t.left, &mut t.right, &mut t.sphere.center_um] {
+                p[2] += sweep.z0_um;
+            }
+            t
+        });
         let sense_s = t.elapsed().as_secs_f64();
         let state = ctl.state().name().to_string();
         let t = Instant::now();
@@ -144,6 +154,8 @@ where
         }
         if matches!(ctl.state(), State::Aborted(_)) {
             rig.halt();
+        } else {
+            sensor.commanded(&command);
         }
         let rec = StepRecord {
             step: steps,
@@ -154,6 +166,7 @@ where
             acquire_s,
             sense_s,
             control_s,
+            truth,
         };
         sense.push(sense_s * 1e3);
         control.push(control_s * 1e3);

@@ -8,10 +8,11 @@
 
 use std::time::Instant;
 
-use super::{Observation, Sensor, SphereObs, SweepData};
+use super::estimate::{Evidence, GateParams, SphereHint, Taken, TipGate};
+use super::{Command, Observation, Sensor, SphereObs, SweepData};
 use crate::error::{Error, Result};
 use crate::frame::Frame;
-use crate::locate::ltpm::{locate_fingers, LtpmParams};
+use crate::locate::ltpm::{self, LtpmParams};
 use crate::locate::spheres::{locate_spheres, SphereParams};
 use crate::sim::rng::Rng;
 use crate::stack::{Backend, StackConfig, StackResult, Stacker};
@@ -42,6 +43,11 @@ pub struct AifSensor {
     /// Seconds the last sweep took to stack, and to locate.
     pub last_stack_s: f64,
     pub last_locate_s: f64,
+    /// Gates the tips on the commanded motion ([`super::estimate`]);
+    /// `None`: LTPM's tips as they come.
+    pub gate: Option<TipGate>,
+    /// How the last sweep's left and right tips were taken.
+    pub last_taken: Option<(Taken, Taken)>,
 }
 
 impl Default for AifSensor {
@@ -60,7 +66,15 @@ impl AifSensor {
             last: None,
             last_stack_s: 0.0,
             last_locate_s: 0.0,
+            gate: Some(TipGate::new(GateParams::default())),
+            last_taken: None,
         }
+    }
+
+    /// Without the motion gate: every sweep's LTPM tips as they come.
+    pub fn ungated(mut self) -> Self {
+        self.gate = None;
+        self
     }
 
     /// The last sweep's stack result.
@@ -93,6 +107,8 @@ impl Sensor for AifSensor {
         let mut obs = observation(sweep);
         let g = &sweep.geometry;
         let mut ltpm = self.ltpm.clone();
+        let z0 = sweep.z0_um;
+        let mut hint = None;
         match locate_spheres(&result, g, &self.spheres) {
             Ok(found) => {
                 // A sphere's rim is not a finger's line (LTPM would group
@@ -105,23 +121,66 @@ impl Sensor for AifSensor {
                         center_um: s.center_um,
                         diameter_um: 2.0 * s.radius_um,
                     })
-                    .collect()
+                    .collect();
+                // The gate's sphere: the one nearest the last it knew.
+                let last = self.gate.as_ref().and_then(|gate| gate.sphere());
+                hint = obs
+                    .spheres
+                    .iter()
+                    .min_by(|a, b| {
+                        let d = |s: &SphereObs| {
+                            last.map_or(0.0, |h| {
+                                (s.center_um[0] - h.center_um[0])
+                                    .hypot(s.center_um[1] - h.center_um[1])
+                            })
+                        };
+                        d(a).total_cmp(&d(b))
+                    })
+                    .map(|s| SphereHint {
+                        center_um: [s.center_um[0], s.center_um[1], s.center_um[2] + z0],
+                        diameter_um: s.diameter_um,
+                    });
             }
             Err(Error::NotFound(_)) => {}
             Err(e) => return Err(e),
         }
-        match locate_fingers(&result, g, &ltpm) {
-            Ok(tips) => {
-                for tip in tips {
-                    match tip.name.as_str() {
-                        "left" => obs.left = Some(tip.tip_um),
-                        "right" => obs.right = Some(tip.tip_um),
-                        _ => {}
-                    }
-                }
-            }
-            Err(Error::NotFound(_)) => {}
+        let fingers = match ltpm::analyse(&result, g, &ltpm) {
+            Ok(report) => report.fingers,
+            Err(Error::NotFound(_)) => Vec::new(),
             Err(e) => return Err(e),
+        };
+        let find = |name: &str| fingers.iter().find(|f| f.tip.name == name);
+        let (left, right) = (find("left"), find("right"));
+        let world = |p: [f64; 3]| [p[0], p[1], p[2] + z0];
+        match self.gate.as_mut() {
+            None => {
+                obs.left = left.map(|f| f.tip.tip_um);
+                obs.right = right.map(|f| f.tip.tip_um);
+            }
+            Some(gate) => {
+                gate.see_sphere(hint);
+                let (res, lp) = (&result, &ltpm);
+                let read = |f: Option<&ltpm::FingerDetection>, y_um: f64| {
+                    let row = g.um_to_px([0.0, y_um])[1];
+                    ltpm::tip_at_row(f?, row, res, g, lp).map(|t| world(t.tip_um))
+                };
+                let al = |y: f64| read(left, y);
+                let ar = |y: f64| read(right, y);
+                let ((l, tl), (r, tr)) = gate.update(
+                    Evidence {
+                        raw: left.map(|f| world(f.tip.tip_um)),
+                        at_row: &al,
+                    },
+                    Evidence {
+                        raw: right.map(|f| world(f.tip.tip_um)),
+                        at_row: &ar,
+                    },
+                );
+                let sweep_z = |p: [f64; 3]| [p[0], p[1], p[2] - z0];
+                obs.left = l.map(sweep_z);
+                obs.right = r.map(sweep_z);
+                self.last_taken = Some((tl, tr));
+            }
         }
         self.last_locate_s = t.elapsed().as_secs_f64();
         self.last = Some(result);
@@ -130,6 +189,12 @@ impl Sensor for AifSensor {
 
     fn last_aif(&self) -> Option<&Frame> {
         self.last.as_ref().map(|r| &r.aif)
+    }
+
+    fn commanded(&mut self, cmd: &Command) {
+        if let Some(gate) = self.gate.as_mut() {
+            gate.commanded(cmd);
+        }
     }
 }
 

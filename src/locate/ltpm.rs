@@ -462,6 +462,40 @@ fn finger_from_lines(
     })
 }
 
+/// The tip of a detected finger placed on image row `row_px` instead of its
+/// lines' top end: x from the inner lines L2, L3 at that row (their mean),
+/// z from the inclined-line fit (step 5) extrapolated to that point; `None`
+/// when no inner line gives a fit. A tracker that knows the tip's row from
+/// the motion it commanded uses it where the top end is unreliable: a
+/// sphere's rim beside the tip lengthens or shortens the lines along the
+/// finger's axis, and the lines' extension is still the axis.
+pub fn tip_at_row(
+    finger: &FingerDetection,
+    row_px: f64,
+    result: &StackResult,
+    geom: &Geometry,
+    params: &LtpmParams,
+) -> Option<Tip> {
+    let inner = finger.matched.inner();
+    let lines: Vec<&FingerLine> = inner.iter().filter_map(|&i| finger.lines.get(i)).collect();
+    if lines.is_empty() || !row_px.is_finite() {
+        return None;
+    }
+    let x = lines.iter().map(|l| l.x_at(row_px)).sum::<f64>() / lines.len() as f64;
+    let tip_px = [x, row_px];
+    let (z, slope, _) = lines
+        .iter()
+        .filter_map(|l| fit_inner_line(l, tip_px, result, geom, params))
+        .min_by(|a, b| a.2.total_cmp(&b.2))?;
+    let xy = geom.px_to_um(tip_px);
+    Some(Tip {
+        tip_um: [xy[0], xy[1], z],
+        tip_px,
+        inclination_deg: Some(slope.atan().to_degrees()),
+        ..finger.tip.clone()
+    })
+}
+
 /// LTPM on one sweep: both fingers (or the pipette with
 /// [`LtpmParams::pipette`]), with their lines and patterns.
 pub fn analyse(result: &StackResult, geom: &Geometry, params: &LtpmParams) -> Result<LtpmReport> {
