@@ -555,3 +555,69 @@ fn cli_pick_records_overlays_and_an_apng_and_fails_in_one_line() {
         assert!(err.starts_with("error: "), "{err}");
     }
 }
+
+/// The motion gate (control::estimate): beside a sphere a tip read far from
+/// where the commanded moves put it is re-read on the predicted row, or
+/// predicted for a couple of sweeps; away from spheres LTPM's tip is taken.
+#[test]
+fn tip_gate_rejects_rim_lengthened_tips_beside_a_sphere_only() {
+    use allfocus::control::estimate::{Evidence, GateParams, SphereHint, Taken, TipGate};
+    let none = |_: f64| None;
+    let mut g = TipGate::new(GateParams::default());
+    let sphere = SphereHint {
+        center_um: [100.0, 50.0, 20.0],
+        diameter_um: 40.0,
+    };
+    let (l0, r0) = ([77.5, 50.0, 20.0], [122.5, 50.0, 20.0]);
+    g.see_sphere(Some(sphere));
+    let ((l, tl), (r, tr)) = g.update(
+        Evidence {
+            raw: Some(l0),
+            at_row: &none,
+        },
+        Evidence {
+            raw: Some(r0),
+            at_row: &none,
+        },
+    );
+    assert_eq!(
+        (l, r, tl, tr),
+        (Some(l0), Some(r0), Taken::Measured, Taken::Measured)
+    );
+    // The stage moves 2 µm in x; the left tip then reads 14 µm up the rim.
+    g.commanded(&Command::Move {
+        stage_um: [2.0, 0.0, 0.0],
+        finger_um: [0.0; 3],
+    });
+    g.see_sphere(Some(sphere));
+    let row = |y: f64| Some([79.5, y, 20.0]);
+    let ((l, tl), (r, _)) = g.update(
+        Evidence {
+            raw: Some([86.0, 36.0, 17.0]),
+            at_row: &row,
+        },
+        Evidence {
+            raw: None,
+            at_row: &none,
+        },
+    );
+    assert_eq!(tl, Taken::Row);
+    assert_eq!(l, Some([79.5, 50.0, 20.0]));
+    // The right one, not found, is predicted from the command.
+    assert_eq!(r, Some([124.5, 50.0, 20.0]));
+    // Far from any sphere the same jump is taken as it comes.
+    let mut g = TipGate::new(GateParams::default());
+    for raw in [l0, [86.0, 36.0, 17.0]] {
+        let ((l, tl), _) = g.update(
+            Evidence {
+                raw: Some(raw),
+                at_row: &none,
+            },
+            Evidence {
+                raw: Some(r0),
+                at_row: &none,
+            },
+        );
+        assert_eq!((l, tl), (Some(raw), Taken::Measured));
+    }
+}

@@ -19,7 +19,10 @@
 //!    offset changes only by fine-module moves), and its gap to the left
 //!    tip is at least the sphere's diameter while a sphere lies between the
 //!    tips (a rigid sphere stops the glass).
-//! 2. A measurement within `gate_um` of the prediction (x and y) is taken.
+//! 2. Only near a sphere (the tip within its radius + `near_um` of the
+//!    sphere's centre) is a measurement gated; elsewhere it is taken as it
+//!    comes. Near one, a measurement within `gate_um` of the prediction (x
+//!    and y) is taken.
 //! 3. Otherwise the tip is re-read on the predicted row
 //!    ([`crate::locate::ltpm::tip_at_row`]): x from the inner lines at that
 //!    row, z from the inclined-line fit there; taken if its x is within the
@@ -56,6 +59,10 @@ pub struct GateParams {
     /// Rejected measurements in a row, agreeing with each other within the
     /// gate, after which they are taken.
     pub reacquire: u32,
+    /// The gate applies to a tip within the sphere's radius plus this of the
+    /// sphere's centre (in x, y), µm; farther out LTPM's tip is taken as
+    /// it comes (and a missing one is still predicted for `coast` sweeps).
+    pub near_um: f64,
     /// How far a tip may be read inside a sphere that lies between the
     /// tips before it is put back on the sphere's outline, µm.
     pub contact_tol_um: f64,
@@ -66,7 +73,8 @@ impl Default for GateParams {
         GateParams {
             gate_um: 3.0,
             coast: 2,
-            reacquire: 3,
+            reacquire: 4,
+            near_um: 12.0,
             contact_tol_um: 1.0,
         }
     }
@@ -189,8 +197,15 @@ impl TipGate {
         right: Evidence,
     ) -> ((Option<[f64; 3]>, Taken), (Option<[f64; 3]>, Taken)) {
         let g = self.params.gate_um;
+        let near = |p: Option<[f64; 3]>| match (p, self.sphere) {
+            (Some(p), Some(s)) => {
+                dist_xy(p, s.center_um) < s.diameter_um / 2.0 + self.params.near_um
+            }
+            _ => false,
+        };
         let left_pred = self.left.est;
-        let l = Self::one(&mut self.left, &self.params, left_pred, left, g);
+        let near_left = near(left_pred.or(left.raw));
+        let l = Self::one(&mut self.left, &self.params, left_pred, left, g, near_left);
         // The right finger rides on the left's fresh measurement.
         let mut right_pred = self.right.est;
         if let (Some(rp), Some(lp), (Some(lv), Taken::Measured | Taken::Row)) =
@@ -215,7 +230,15 @@ impl TipGate {
             }
         }
         let gx = g + self.finger_x[0] + self.finger_x[1];
-        let mut r = Self::one(&mut self.right, &self.params, right_pred, right, gx);
+        let near_right = near(right_pred.or(right.raw));
+        let mut r = Self::one(
+            &mut self.right,
+            &self.params,
+            right_pred,
+            right,
+            gx,
+            near_right,
+        );
         let mut l = l;
         // Glass does not overlap a rigid sphere: a tip read into the sphere
         // between the tips (its rim lengthening the finger's inner line) is
@@ -247,8 +270,12 @@ impl TipGate {
         pred: Option<[f64; 3]>,
         ev: Evidence,
         gate_x: f64,
+        near: bool,
     ) -> (Option<[f64; 3]>, Taken) {
         let g = p.gate_um;
+        // Away from spheres LTPM's tip is what it reads (and re-anchors a
+        // prediction the moves' errors have drifted).
+        let pred = pred.filter(|_| near || ev.raw.is_none());
         let Some(pred) = pred else {
             return match ev.raw {
                 Some(v) => (Some(t.take(v)), Taken::Measured),

@@ -298,6 +298,10 @@ pub struct PickController {
     push_um: f64,
     /// Midpoint of the tips at the release.
     release_mid: [f64; 3],
+    /// The left tip when the grasp closed: while the sphere is held, the
+    /// stage's position is read from the left finger (on the stage only,
+    /// not the one pressed on the sphere), offset to the grasp's midpoint.
+    grasp_left: [f64; 3],
     /// Sweeps in a row whose measured gap says the close went past the
     /// sphere (two abort: one sweep's tips may be off).
     doubts: u32,
@@ -334,6 +338,7 @@ impl PickController {
             push_um: 0.0,
             release_mid: [0.0; 3],
             doubts: 0,
+            grasp_left: [0.0; 3],
         })
     }
 
@@ -426,6 +431,13 @@ impl PickController {
             stage_um: [0.0; 3],
             finger_um: step,
         })
+    }
+
+    /// The grasp's midpoint while the sphere is held, read from the left tip
+    /// (the stage moves both fingers and the held sphere alike; the right
+    /// tip, pressed on the sphere, reads µm off along its axis).
+    fn held_mid(&self, left: [f64; 3]) -> [f64; 3] {
+        add(left, sub(self.plan.grasp_mid_um, self.grasp_left))
     }
 
     /// Stage step toward `goal` (midpoint xy, tips' mean z); `None` when
@@ -660,6 +672,7 @@ impl PickController {
                 }
                 // The reference of the held moves, as the tips now stand.
                 self.plan.grasp_mid_um = mid;
+                self.grasp_left = left;
                 let room = obs.sweep_z_um[1] - 2.0 * p.edge_margin_um - mid[2];
                 self.plan.lift_um = p.lift_um.unwrap_or(d).min(room).max(0.0);
                 self.goal = Some(add(self.plan.grasp_mid_um, [0.0, 0.0, self.plan.lift_um]));
@@ -669,8 +682,9 @@ impl PickController {
                 Command::Hold
             }
             State::Lift => {
+                let here = self.held_mid(left);
                 let goal = self.goal.unwrap_or(self.plan.grasp_mid_um);
-                if let Some(cmd) = self.toward([mid[0], mid[1], goal[2]], mid, obs) {
+                if let Some(cmd) = self.toward([here[0], here[1], goal[2]], here, obs) {
                     return cmd;
                 }
                 // Did the sphere come along? A sphere still on the plate where
@@ -693,8 +707,9 @@ impl PickController {
                 Command::Hold
             }
             State::Transport => {
-                let goal = self.goal.unwrap_or(mid);
-                match self.toward(goal, mid, obs) {
+                let here = self.held_mid(left);
+                let goal = self.goal.unwrap_or(here);
+                match self.toward(goal, here, obs) {
                     Some(cmd) => cmd,
                     None => {
                         let g = add(self.plan.grasp_mid_um, p.transport_um);
@@ -705,8 +720,9 @@ impl PickController {
                 }
             }
             State::Lower => {
-                let goal = self.goal.unwrap_or(mid);
-                match self.toward(goal, mid, obs) {
+                let here = self.held_mid(left);
+                let goal = self.goal.unwrap_or(here);
+                match self.toward(goal, here, obs) {
                     Some(cmd) => cmd,
                     None => {
                         self.go(State::Release);
