@@ -25,7 +25,12 @@
 //!
 //! Every motion step is closed-loop on the latest tips (and, before contact,
 //! the sphere), a proportional step clipped to the hand's speed limit
-//! (100 µm/s, paper B §5.1) times the AIF period. Each state has a timeout;
+//! (100 µm/s, paper B §5.1) times the AIF period. While the sphere is held
+//! (Lift, Transport, Lower) the stage's position is read from the left tip,
+//! offset to the grasp's midpoint: the stage carries both fingers and the
+//! sphere alike, and the right tip, pressed on the sphere, reads µm off
+//! along its axis (so the midpoint would move by its changing error, and
+//! the sphere with it). Each state has a timeout;
 //! losing a finger (or the sphere where it is needed) for more than
 //! `lost_limit` sweeps in a row aborts with the reason, and an abort's one
 //! command is [`Command::Halt`]: every axis stops where it is.
@@ -45,7 +50,7 @@ pub struct PickParams {
     /// The transport (100 µm in x, Step 3).
     pub transport_um: [f64; 3],
     /// The lift; `None`: one diameter (Step 2), capped so that the tips stay
-    /// `2·edge_margin_um` below the sweep's top (a 96 µm sphere cannot rise
+    /// `top_margin_um` below the sweep's top (a 96 µm sphere cannot rise
     /// 96 µm inside an 80 µm SWING).
     pub lift_um: Option<f64>,
     /// Hand speed limit, µm/s (100, paper B §5.1).
@@ -71,6 +76,11 @@ pub struct PickParams {
     pub state_timeout_s: f64,
     /// How far inside the sweep's z range every object must lie, µm.
     pub edge_margin_um: f64,
+    /// Room kept between the lifted tips and the sweep's top, µm: within a
+    /// few µm of the sweep's last plane the depth map reads z high (a tip
+    /// 4 µm below the top of an 80 µm SWING read 4–11 µm high) and LTPM
+    /// loses the finger pressed on the sphere.
+    pub top_margin_um: f64,
     /// Placement tolerance of the verification, µm; `None`: `max(4, D/5)`.
     pub place_tol_um: Option<f64>,
     /// Narrow SWING after measuring the sphere (§5.2's proposal).
@@ -95,6 +105,7 @@ impl Default for PickParams {
             lost_limit: 5,
             state_timeout_s: 8.0,
             edge_margin_um: 2.0,
+            top_margin_um: 10.0,
             place_tol_um: None,
             adaptive_swing: false,
         }
@@ -118,6 +129,7 @@ impl PickParams {
             && pos(self.probe_um)
             && pos(self.state_timeout_s)
             && nonneg(self.edge_margin_um)
+            && nonneg(self.top_margin_um)
             && self.place_tol_um.is_none_or(pos);
         if ok {
             Ok(())
@@ -598,7 +610,7 @@ impl PickController {
                 // Room below the tips for a push-off stroke, margins at both
                 // ends, the lift above.
                 let push = (r / 2.0).min(5.0) + 1.0;
-                let need = lift + 4.0 * p.edge_margin_um + push;
+                let need = lift + 2.0 * p.edge_margin_um + p.top_margin_um + push;
                 let swing = [20.0, 40.0, 60.0, 80.0, 100.0]
                     .into_iter()
                     .find(|&s| s >= need)
@@ -673,7 +685,7 @@ impl PickController {
                 // The reference of the held moves, as the tips now stand.
                 self.plan.grasp_mid_um = mid;
                 self.grasp_left = left;
-                let room = obs.sweep_z_um[1] - 2.0 * p.edge_margin_um - mid[2];
+                let room = obs.sweep_z_um[1] - p.top_margin_um - mid[2];
                 self.plan.lift_um = p.lift_um.unwrap_or(d).min(room).max(0.0);
                 self.goal = Some(add(self.plan.grasp_mid_um, [0.0, 0.0, self.plan.lift_um]));
                 let goal = self.goal;
