@@ -122,6 +122,9 @@ impl Track {
     }
 }
 
+/// One tip's estimate (world µm; `None`: missing) and how it was taken.
+pub type TipEstimate = (Option<[f64; 3]>, Taken);
+
 /// A sphere the gate knows of (world coordinates), for the contact rule.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SphereHint {
@@ -185,17 +188,13 @@ impl TipGate {
     }
 
     /// The sphere the gate saw last.
-    pub fn sphere(&self) -> Option<SphereHint> {
+    pub fn last_sphere(&self) -> Option<SphereHint> {
         self.last_sphere
     }
 
     /// This sweep's tips (world coordinates) from the fingers' evidence, and
     /// how each was taken.
-    pub fn update(
-        &mut self,
-        left: Evidence,
-        right: Evidence,
-    ) -> ((Option<[f64; 3]>, Taken), (Option<[f64; 3]>, Taken)) {
+    pub fn update(&mut self, left: Evidence, right: Evidence) -> (TipEstimate, TipEstimate) {
         let g = self.params.gate_um;
         let near = |p: Option<[f64; 3]>| match (p, self.sphere) {
             (Some(p), Some(s)) => {
@@ -271,7 +270,7 @@ impl TipGate {
         ev: Evidence,
         gate_x: f64,
         near: bool,
-    ) -> (Option<[f64; 3]>, Taken) {
+    ) -> TipEstimate {
         let g = p.gate_um;
         // Away from spheres LTPM's tip is what it reads (and re-anchors a
         // prediction the moves' errors have drifted).

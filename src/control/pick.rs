@@ -15,7 +15,7 @@
 //! | [`State::Advance`] | stage: midpoint onto the sphere's centre, so it lies between the fingers (Fig. 13c) | within tolerance |
 //! | [`State::Close`] | fine module: gap to D − 5 µm (Step 2), fed forward past the contact | delivered; gap ≈ D checks the sphere is held (a gap below D − 2.5 µm in two sweeps in a row aborts) |
 //! | [`State::Lift`] | stage: up by about one diameter (capped by the sweep's top) (Fig. 13d) | within `tol_z`; a sphere left on the plate aborts |
-//! | [`State::Transport`] | stage: 100 µm in x (Step 3, Fig. 13e) | within `tol_xy` |
+//! | [`State::Transport`] | stage: 100 µm in x (Step 3, Fig. 13e), z as Lift left it | within `tol_xy` |
 //! | [`State::Lower`] | stage: down by the lift (Step 4) | within `tol_z` |
 //! | [`State::Release`] | fine module: gap back to D + 5 µm (Fig. 13f) | within `tol_xy` |
 //! | [`State::Probe`] | stage: backs away in y by `max(probe_um, r + clearance)`; a sphere that follows by half that is stuck to a finger | done |
@@ -720,7 +720,13 @@ impl PickController {
             }
             State::Transport => {
                 let here = self.held_mid(left);
-                let goal = self.goal.unwrap_or(here);
+                let mut goal = self.goal.unwrap_or(here);
+                if p.transport_um[2] == 0.0 {
+                    // The stage keeps the z Lift reached: near the sweep's
+                    // top the tips' z reads µm off from sweep to sweep, and
+                    // chasing it only shakes the held sphere.
+                    goal[2] = here[2];
+                }
                 match self.toward(goal, here, obs) {
                     Some(cmd) => cmd,
                     None => {

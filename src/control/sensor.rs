@@ -123,7 +123,7 @@ impl Sensor for AifSensor {
                     })
                     .collect();
                 // The gate's sphere: the one nearest the last it knew.
-                let last = self.gate.as_ref().and_then(|gate| gate.sphere());
+                let last = self.gate.as_ref().and_then(|gate| gate.last_sphere());
                 hint = obs
                     .spheres
                     .iter()
