@@ -32,9 +32,8 @@
 //!    up to `coast` sweeps (the motion is known), then the tip is reported
 //!    missing (the controller holds, and aborts after its own limit).
 //!    Measurements that keep disagreeing with the prediction but agree with
-//!    each other for `reacquire` sweeps in a row are taken, whether or not
-//!    the re-read row was taken meanwhile (the hand moved otherwise than
-//!    commanded, or the prediction took on an error: it heals).
+//!    each other for `reacquire` sweeps are taken (the hand moved otherwise
+//!    than commanded, e.g. it was blocked).
 //!
 //! 5. Glass does not overlap a rigid sphere: where the sweep shows a sphere
 //!    between the tips and level with one, that tip's x is kept outside the
@@ -286,9 +285,11 @@ impl TipGate {
         if let Some(v) = ev.raw.filter(|&v| near(v)) {
             return (Some(t.take(v)), Taken::Measured);
         }
-        // Readings that keep disagreeing with the prediction but agree with
-        // each other win after `reacquire` sweeps, even where the re-read
-        // row was taken meanwhile (a prediction gone wrong heals).
+        if ev.raw.is_some() {
+            if let Some(v) = (ev.at_row)(pred[1]).filter(|&v| near(v)) {
+                return (Some(t.take(v)), Taken::Row);
+            }
+        }
         if let Some(v) = ev.raw {
             match t.pending {
                 Some(q) if dist_xy(q, v) <= g => t.pending_n += 1,
@@ -297,11 +298,6 @@ impl TipGate {
             t.pending = Some(v);
             if t.pending_n >= p.reacquire.max(1) {
                 return (Some(t.take(v)), Taken::Reacquired);
-            }
-            if let Some(v) = (ev.at_row)(pred[1]).filter(|&v| near(v)) {
-                t.est = Some(v);
-                t.misses = 0;
-                return (Some(v), Taken::Row);
             }
         }
         t.est = Some(pred);
