@@ -332,14 +332,20 @@ fn physics_makes_small_spheres_fail_more_under_doubled_noise() {
         ..RigParams::default()
     };
     let rate = |d: f64, rig: &RigParams| {
-        let n = 40;
+        // 200 trials (a second without rendering): at 40 the 20 µm rate's
+        // sampling error (±2–3 %) is as large as its margin over 95 %.
+        let n = 200;
         let ok = (0..n)
             .filter(|&i| {
                 let mut s = TruthSensor::new(TruthSensorParams {
                     seed: i,
                     ..TruthSensorParams::default()
                 });
-                sim_trial(d, 100 + i, rig.clone(), &mut s).success
+                let t = sim_trial(d, 100 + i, rig.clone(), &mut s);
+                if !t.success {
+                    eprintln!("{d} µm seed {}: {:?} {:?}", 100 + i, t.cause, t.error_um);
+                }
+                t.success
             })
             .count();
         ok as f64 / n as f64
