@@ -13,9 +13,9 @@
 //! | [`State::Relatch`] | re-measures the sphere in the new sweep | seen |
 //! | [`State::PreGrasp`] | stage: tips' midpoint to the sphere's x, `r + clearance` below it in the image, tips at the sphere's z | within tolerance |
 //! | [`State::Advance`] | stage: midpoint onto the sphere's centre, so it lies between the fingers (Fig. 13c) | within tolerance |
-//! | [`State::Close`] | fine module: gap to D − 5 µm (Step 2), fed forward past the contact | delivered; gap ≈ D checks the sphere is held |
+//! | [`State::Close`] | fine module: gap to D − 5 µm (Step 2), fed forward past the contact | delivered; gap ≈ D checks the sphere is held (a gap below D − 2.5 µm in two sweeps in a row aborts) |
 //! | [`State::Lift`] | stage: up by about one diameter (capped by the sweep's top) (Fig. 13d) | within `tol_z`; a sphere left on the plate aborts |
-//! | [`State::Transport`] | stage: 100 µm in x (Step 3, Fig. 13e) | within `tol_xy` |
+//! | [`State::Transport`] | stage: 100 µm in x (Step 3, Fig. 13e), z as Lift left it | within `tol_xy` |
 //! | [`State::Lower`] | stage: down by the lift (Step 4) | within `tol_z` |
 //! | [`State::Release`] | fine module: gap back to D + 5 µm (Fig. 13f) | within `tol_xy` |
 //! | [`State::Probe`] | stage: backs away in y by `max(probe_um, r + clearance)`; a sphere that follows by half that is stuck to a finger | done |
@@ -25,7 +25,12 @@
 //!
 //! Every motion step is closed-loop on the latest tips (and, before contact,
 //! the sphere), a proportional step clipped to the hand's speed limit
-//! (100 µm/s, paper B §5.1) times the AIF period. Each state has a timeout;
+//! (100 µm/s, paper B §5.1) times the AIF period. While the sphere is held
+//! (Lift, Transport, Lower) the stage's position is read from the left tip,
+//! offset to the grasp's midpoint: the stage carries both fingers and the
+//! sphere alike, and the right tip, pressed on the sphere, reads µm off
+//! along its axis (so the midpoint would move by its changing error, and
+//! the sphere with it). Each state has a timeout;
 //! losing a finger (or the sphere where it is needed) for more than
 //! `lost_limit` sweeps in a row aborts with the reason, and an abort's one
 //! command is [`Command::Halt`]: every axis stops where it is.
@@ -45,7 +50,7 @@ pub struct PickParams {
     /// The transport (100 µm in x, Step 3).
     pub transport_um: [f64; 3],
     /// The lift; `None`: one diameter (Step 2), capped so that the tips stay
-    /// `2·edge_margin_um` below the sweep's top (a 96 µm sphere cannot rise
+    /// `top_margin_um` below the sweep's top (a 96 µm sphere cannot rise
     /// 96 µm inside an 80 µm SWING).
     pub lift_um: Option<f64>,
     /// Hand speed limit, µm/s (100, paper B §5.1).
@@ -71,6 +76,11 @@ pub struct PickParams {
     pub state_timeout_s: f64,
     /// How far inside the sweep's z range every object must lie, µm.
     pub edge_margin_um: f64,
+    /// Room kept between the lifted tips and the sweep's top, µm: within a
+    /// few µm of the sweep's last plane the depth map reads z high (a tip
+    /// 4 µm below the top of an 80 µm SWING read 4–11 µm high) and LTPM
+    /// loses the finger pressed on the sphere.
+    pub top_margin_um: f64,
     /// Placement tolerance of the verification, µm; `None`: `max(4, D/5)`.
     pub place_tol_um: Option<f64>,
     /// Narrow SWING after measuring the sphere (§5.2's proposal).
@@ -95,6 +105,7 @@ impl Default for PickParams {
             lost_limit: 5,
             state_timeout_s: 8.0,
             edge_margin_um: 2.0,
+            top_margin_um: 10.0,
             place_tol_um: None,
             adaptive_swing: false,
         }
@@ -118,6 +129,7 @@ impl PickParams {
             && pos(self.probe_um)
             && pos(self.state_timeout_s)
             && nonneg(self.edge_margin_um)
+            && nonneg(self.top_margin_um)
             && self.place_tol_um.is_none_or(pos);
         if ok {
             Ok(())
@@ -298,6 +310,13 @@ pub struct PickController {
     push_um: f64,
     /// Midpoint of the tips at the release.
     release_mid: [f64; 3],
+    /// The left tip when the grasp closed: while the sphere is held, the
+    /// stage's position is read from the left finger (on the stage only,
+    /// not the one pressed on the sphere), offset to the grasp's midpoint.
+    grasp_left: [f64; 3],
+    /// Sweeps in a row whose measured gap says the close went past the
+    /// sphere (two abort: one sweep's tips may be off).
+    doubts: u32,
 }
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -330,6 +349,8 @@ impl PickController {
             pushes: 0,
             push_um: 0.0,
             release_mid: [0.0; 3],
+            doubts: 0,
+            grasp_left: [0.0; 3],
         })
     }
 
@@ -367,6 +388,7 @@ impl PickController {
         self.entered_s = None;
         self.goal = None;
         self.lost = 0;
+        self.doubts = 0;
     }
 
     fn clip(&self, v: [f64; 3]) -> [f64; 3] {
@@ -421,6 +443,13 @@ impl PickController {
             stage_um: [0.0; 3],
             finger_um: step,
         })
+    }
+
+    /// The grasp's midpoint while the sphere is held, read from the left tip
+    /// (the stage moves both fingers and the held sphere alike; the right
+    /// tip, pressed on the sphere, reads µm off along its axis).
+    fn held_mid(&self, left: [f64; 3]) -> [f64; 3] {
+        add(left, sub(self.plan.grasp_mid_um, self.grasp_left))
     }
 
     /// Stage step toward `goal` (midpoint xy, tips' mean z); `None` when
@@ -581,7 +610,7 @@ impl PickController {
                 // Room below the tips for a push-off stroke, margins at both
                 // ends, the lift above.
                 let push = (r / 2.0).min(5.0) + 1.0;
-                let need = lift + 4.0 * p.edge_margin_um + push;
+                let need = lift + 2.0 * p.edge_margin_um + p.top_margin_um + push;
                 let swing = [20.0, 40.0, 60.0, 80.0, 100.0]
                     .into_iter()
                     .find(|&s| s >= need)
@@ -644,13 +673,19 @@ impl PickController {
                     return cmd;
                 }
                 if gap < d - p.close_margin_um / 2.0 {
+                    // One more sweep's evidence before deciding.
+                    self.doubts += 1;
+                    if self.doubts < 2 {
+                        return Command::Hold;
+                    }
                     return self.abort(AbortReason::GraspFailed(format!(
                         "the fingers closed to {gap:.1} µm, past the {d:.1} µm sphere"
                     )));
                 }
                 // The reference of the held moves, as the tips now stand.
                 self.plan.grasp_mid_um = mid;
-                let room = obs.sweep_z_um[1] - 2.0 * p.edge_margin_um - mid[2];
+                self.grasp_left = left;
+                let room = obs.sweep_z_um[1] - p.top_margin_um - mid[2];
                 self.plan.lift_um = p.lift_um.unwrap_or(d).min(room).max(0.0);
                 self.goal = Some(add(self.plan.grasp_mid_um, [0.0, 0.0, self.plan.lift_um]));
                 let goal = self.goal;
@@ -659,8 +694,9 @@ impl PickController {
                 Command::Hold
             }
             State::Lift => {
+                let here = self.held_mid(left);
                 let goal = self.goal.unwrap_or(self.plan.grasp_mid_um);
-                if let Some(cmd) = self.toward([mid[0], mid[1], goal[2]], mid, obs) {
+                if let Some(cmd) = self.toward([here[0], here[1], goal[2]], here, obs) {
                     return cmd;
                 }
                 // Did the sphere come along? A sphere still on the plate where
@@ -683,8 +719,15 @@ impl PickController {
                 Command::Hold
             }
             State::Transport => {
-                let goal = self.goal.unwrap_or(mid);
-                match self.toward(goal, mid, obs) {
+                let here = self.held_mid(left);
+                let mut goal = self.goal.unwrap_or(here);
+                if p.transport_um[2] == 0.0 {
+                    // The stage keeps the z Lift reached: near the sweep's
+                    // top the tips' z reads µm off from sweep to sweep, and
+                    // chasing it only shakes the held sphere.
+                    goal[2] = here[2];
+                }
+                match self.toward(goal, here, obs) {
                     Some(cmd) => cmd,
                     None => {
                         let g = add(self.plan.grasp_mid_um, p.transport_um);
@@ -695,8 +738,9 @@ impl PickController {
                 }
             }
             State::Lower => {
-                let goal = self.goal.unwrap_or(mid);
-                match self.toward(goal, mid, obs) {
+                let here = self.held_mid(left);
+                let goal = self.goal.unwrap_or(here);
+                match self.toward(goal, here, obs) {
                     Some(cmd) => cmd,
                     None => {
                         self.go(State::Release);
