@@ -39,7 +39,7 @@ pub struct BatchArgs {
     /// and batch.json / batch.csv.
     #[arg(long, short, value_name = "DIR")]
     pub out: PathBuf,
-    /// Stacks in flight at once [default: the number of cores].
+    /// Stacks in flight at once [default: twice the number of cores].
     #[arg(long, short = 'j', value_name = "N")]
     pub jobs: Option<usize>,
     #[command(flatten)]
@@ -83,7 +83,11 @@ pub fn run(args: BatchArgs) -> Result<()> {
     let start = Instant::now();
     let opts = args.flags.options();
     check_options(&opts, &args.out)?;
-    let jobs = args.jobs.unwrap_or_else(rayon::current_num_threads);
+    // Twice the cores: a stack encoding its outputs on its worker's thread,
+    // or waiting for its next frames, then leaves the compute pool to the
+    // others (200 × 30 × 512² on 2 cores: 5.95–6.36 s with 4 jobs against
+    // 6.67–6.94 s with 2; docs/batch.md).
+    let jobs = args.jobs.unwrap_or_else(|| 2 * rayon::current_num_threads());
     if jobs == 0 {
         bail!("--jobs must be at least 1");
     }
