@@ -87,7 +87,9 @@ pub fn run(args: BatchArgs) -> Result<()> {
     // or waiting for its next frames, then leaves the compute pool to the
     // others (200 × 30 × 512² on 2 cores: 5.95–6.36 s with 4 jobs against
     // 6.67–6.94 s with 2; docs/batch.md).
-    let jobs = args.jobs.unwrap_or_else(|| 2 * rayon::current_num_threads());
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| 2 * rayon::current_num_threads());
     if jobs == 0 {
         bail!("--jobs must be at least 1");
     }
