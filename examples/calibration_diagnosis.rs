@@ -14,6 +14,25 @@ use allfocus::locate::Tip;
 /// the match confidence).
 type Record = ([f64; 3], [f64; 3], [f64; 2], f64, f64);
 
+/// The simulator's true tip of the lower (measured) needle, µm.
+fn true_lower_um(s: &Sweep) -> [f64; 3] {
+    let truth = s
+        .truth
+        .as_ref()
+        .expect("a simulated sweep carries its truth");
+    truth
+        .iter()
+        .find(|x| x.name == "lower")
+        .expect("the lower needle")
+        .tip_um
+}
+
+/// [`true_lower_um`] in the sweep's window pixels.
+fn true_lower_px(s: &Sweep) -> [f64; 2] {
+    let (t, o) = (true_lower_um(s), s.origin_um());
+    s.geometry().um_to_px([t[0] - o[0], t[1] - o[1]])
+}
+
 /// The real sensor, recording every located tip beside the truth.
 struct Rec {
     inner: LocateSensor,
@@ -33,22 +52,7 @@ impl TipSensor for Rec {
         let px = s
             .geometry()
             .um_to_px([t.tip_um[0] - o[0], t.tip_um[1] - o[1]]);
-        let truth = s
-            .truth
-            .as_ref()
-            .unwrap()
-            .iter()
-            .find(|x| x.name == "lower")
-            .unwrap()
-            .tip_um;
-        eprintln!(
-            "capture guess px {:?} truth px {:?}",
-            px,
-            [
-                truth[0] / 0.8 - 0.5 - s.origin_px[0] as f64,
-                truth[1] / 0.8 - 0.5 - s.origin_px[1] as f64
-            ]
-        );
+        eprintln!("capture guess px {:?} truth px {:?}", px, true_lower_px(s));
         eprintln!(
             "capture es {:?}",
             allfocus::locate::refine::tip_edge_spread(&g, px, [1.0, 0.0], 16.0, 7, 10)
@@ -71,22 +75,7 @@ impl TipSensor for Rec {
                 r.tip_px[0] - s.origin_px[0] as f64,
                 r.tip_px[1] - s.origin_px[1] as f64,
             ];
-            let truth = s
-                .truth
-                .as_ref()
-                .unwrap()
-                .iter()
-                .find(|x| x.name == "lower")
-                .unwrap()
-                .tip_um;
-            eprintln!(
-                "located px {:?} truth px {:?}",
-                px,
-                [
-                    truth[0] / 0.8 - 0.5 - s.origin_px[0] as f64,
-                    truth[1] / 0.8 - 0.5 - s.origin_px[1] as f64
-                ]
-            );
+            eprintln!("located px {:?} truth px {:?}", px, true_lower_px(s));
             let (cx, cy) = (px[0].round() as i64, px[1].round() as i64);
             for y in cy - 8..=cy + 8 {
                 let mut l = format!("{y:4}:");
@@ -163,14 +152,7 @@ impl TipSensor for Rec {
                 allfocus::locate::refine::tip_edge_spread(&g, r0.tip_px, [1.0, 0.0], 6.0, 7, 3)
             );
         }
-        let truth = s
-            .truth
-            .as_ref()
-            .unwrap()
-            .iter()
-            .find(|x| x.name == "lower")
-            .unwrap()
-            .tip_um;
+        let truth = true_lower_um(s);
         let zc = s.spec.z0_um + 0.5 * (s.spec.planes() as f64 - 1.0) * s.spec.plane_um();
         self.log.push((
             r.tip_um,
