@@ -23,6 +23,9 @@
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
 use super::{
     depth_and_confidence, fast_ln, height_by_scale, peak_offset_from_logs, refined_offset,
     Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
@@ -35,7 +38,7 @@ use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 pub const BATCH: usize = 8;
 
 /// An accumulator lane: u16 or u32.
-trait Lane: Copy + Default + Send + Sync + PartialEq + PartialOrd + 'static {
+trait Lane: bytemuck::Pod + Default + Send + Sync + PartialEq + PartialOrd {
     /// All ones: "not seen" for the neighbour values, and the true mask.
     const UNKNOWN: Self;
     const BITS: u32;
@@ -87,10 +90,21 @@ macro_rules! lane {
 lane!(u16);
 lane!(u32);
 
-/// A focus sample: u8 (grey or luma) or u16.
-trait Sample: Copy + Default + Send + Sync + 'static {
-    fn absdiff<L: Lane>(self, o: Self) -> L;
+/// A value that widens to u32: a focus sample or a packed RGB pixel.
+trait Widen: Copy {
     fn to_u32(self) -> u32;
+}
+
+impl Widen for u32 {
+    #[inline(always)]
+    fn to_u32(self) -> u32 {
+        self
+    }
+}
+
+/// A focus sample: u8 (grey or luma) or u16.
+trait Sample: Widen + bytemuck::Pod + Default + Send + Sync {
+    fn absdiff<L: Lane>(self, o: Self) -> L;
 }
 
 impl Sample for u8 {
@@ -98,6 +112,9 @@ impl Sample for u8 {
     fn absdiff<L: Lane>(self, o: Self) -> L {
         L::from_u32(self.abs_diff(o) as u32)
     }
+}
+
+impl Widen for u8 {
     #[inline(always)]
     fn to_u32(self) -> u32 {
         self as u32
@@ -109,6 +126,9 @@ impl Sample for u16 {
     fn absdiff<L: Lane>(self, o: Self) -> L {
         L::from_u32(self.abs_diff(o) as u32)
     }
+}
+
+impl Widen for u16 {
     #[inline(always)]
     fn to_u32(self) -> u32 {
         self as u32
@@ -278,7 +298,7 @@ struct Band<L: Lane, P: Pix> {
     /// Per batch slot: the running vertical area sum of the current row,
     /// stored from offset a, with a columns of edge padding on either side.
     vsum: Vec<Vec<L>>,
-    /// The IQM of the current row.
+    /// Per batch slot, the IQM of the current row (`wp` wide).
     iqm: Vec<L>,
     /// Partial sums for [`area_sum_row`].
     area_scratch: Vec<Vec<L>>,
@@ -304,7 +324,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
             vsum: (0..BATCH)
                 .map(|_| vec![L::default(); g.wp + 2 * g.a])
                 .collect(),
-            iqm: vec![L::default(); g.wp],
+            iqm: vec![L::default(); BATCH * g.wp],
             area_scratch: (0..(2 * g.a + 1).ilog2())
                 .map(|_| vec![L::default(); g.wp + 2 * g.a])
                 .collect(),
@@ -334,7 +354,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx2")]
     unsafe fn process_avx512<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
-        self.process(g, slots)
+        self.process_rows(g, slots, true)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -343,17 +363,37 @@ impl<L: Lane, P: Pix> Band<L, P> {
         self.process(g, slots)
     }
 
+    /// The state block of lanes `at..at + BLOCK`.
+    #[inline(always)]
+    fn state_block(&mut self, at: usize) -> StateBlock<'_, L, P> {
+        StateBlock {
+            best: block_mut(&mut self.best, at),
+            plane: block_mut(&mut self.plane, at),
+            aif: block_mut(&mut self.aif, at),
+            left: block_mut(&mut self.left, at),
+            right: block_mut(&mut self.right, at),
+            prev: block_mut(&mut self.prev, at),
+            sum_lo: block_mut(&mut self.sum_lo, at),
+            sum_hi: block_mut(&mut self.sum_hi, at),
+        }
+    }
+
     /// Runs the band's rows of every frame in `slots` through the selection.
     #[inline(always)]
     fn process<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
+        self.process_rows(g, slots, false)
+    }
+
+    /// [`Band::process`], with the hand-written AVX-512 selection where
+    /// `avx512` is set (only from [`Band::process_avx512`]) and it applies.
+    #[inline(always)]
+    fn process_rows<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>], avx512: bool) {
         let (a, wp, n_ring) = (g.a, g.wp, 2 * g.a as isize + 1);
         let y0 = self.y0 as isize;
         let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
         for y in self.y0..self.y1 {
             for (s, slot) in slots.iter().enumerate() {
-                let o = (y - self.y0) * wp;
-                let row = &slot.samples[y * g.pw() + g.r..];
-                let iqm_row = &mut self.iqm;
+                let iqm_row = &mut self.iqm[s * wp..(s + 1) * wp];
                 if slot.map.is_empty() {
                     let (ring, vsum) = (&mut self.ring[s], &mut self.vsum[s]);
                     let vs = &mut vsum[a..a + wp];
@@ -373,6 +413,16 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         }
                         let at = vy.rem_euclid(n_ring) as usize * wp;
                         let leaving = y != self.y0;
+                        #[cfg(target_arch = "x86_64")]
+                        if avx512 && g.r == 1 && L::BITS == 16 && std::mem::size_of::<S>() == 1 {
+                            use bytemuck::{cast_slice, cast_slice_mut};
+                            let rows = [0, 1, 2].map(|q| cast_slice(rows[q]));
+                            let ring = cast_slice_mut(&mut ring[at..at + wp]);
+                            // SAFETY: only `process_avx512` sets `avx512`, and it
+                            // runs only on CPUs that report AVX-512 F and BW.
+                            unsafe { avx512::disp_row_r1(rows, ring, cast_slice_mut(vs), leaving) };
+                            continue;
+                        }
                         for x0 in (0..wp).step_by(BLOCK) {
                             let d: [L; BLOCK] = disp_block(&rows[..=2 * g.r], g.r, x0);
                             let old: &mut [L; BLOCK] = block_mut(ring, at + x0);
@@ -397,37 +447,29 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         *o = L::from_u32(v);
                     }
                 }
-                for x0 in (0..wp).step_by(BLOCK) {
-                    let iqm: &[L; BLOCK] = block(iqm_row, x0);
-                    let mut src = [P::default(); BLOCK];
+            }
+            // The selection, one block at a time through every frame of the
+            // batch.
+            let o = (y - self.y0) * wp;
+            #[cfg(target_arch = "x86_64")]
+            if avx512 && self.select_row_avx512(g, o, y, slots) {
+                continue;
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = avx512;
+            for x0 in (0..wp).step_by(BLOCK) {
+                for (s, slot) in slots.iter().enumerate() {
+                    let iqm: [L; BLOCK] = *block(&self.iqm, s * wp + x0);
+                    let (k, nb) = (slot.plane, slot.nb);
+                    // The AIF's source pixels are read in the blend itself: a
+                    // copy loop of their own was left to byte inserts.
                     if slot.rgb.is_empty() {
-                        let sm: &[S; BLOCK] = block(row, x0);
-                        for i in 0..BLOCK {
-                            src[i] = P::from_u32(sm[i].to_u32());
-                        }
+                        let src: &[S; BLOCK] = block(&slot.samples, y * g.pw() + g.r + x0);
+                        select_block(&iqm, src, self.state_block(o + x0), k, nb);
                     } else {
-                        let rgb: &[u32; BLOCK] = block(&slot.rgb, y * wp + x0);
-                        for i in 0..BLOCK {
-                            src[i] = P::from_u32(rgb[i]);
-                        }
+                        let src: &[u32; BLOCK] = block(&slot.rgb, y * wp + x0);
+                        select_block(&iqm, src, self.state_block(o + x0), k, nb);
                     }
-                    let at = o + x0;
-                    select_block(
-                        iqm,
-                        &src,
-                        StateBlock {
-                            best: block_mut(&mut self.best, at),
-                            plane: block_mut(&mut self.plane, at),
-                            aif: block_mut(&mut self.aif, at),
-                            left: block_mut(&mut self.left, at),
-                            right: block_mut(&mut self.right, at),
-                            prev: block_mut(&mut self.prev, at),
-                            sum_lo: block_mut(&mut self.sum_lo, at),
-                            sum_hi: block_mut(&mut self.sum_hi, at),
-                        },
-                        slot.plane,
-                        slot.nb,
-                    );
                 }
             }
         }
@@ -435,6 +477,53 @@ impl<L: Lane, P: Pix> Band<L, P> {
 }
 
 impl<L: Lane, P: Pix> Band<L, P> {
+    /// Runs state row `o` (image row `y`) through [`avx512::select_row`]
+    /// if this engine is the one it is written for: u16 lanes, 8-bit grey
+    /// samples and AIF. Returns whether it did. Only for CPUs with AVX-512BW.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn select_row_avx512<S: Sample>(
+        &mut self,
+        g: Geometry,
+        o: usize,
+        y: usize,
+        slots: &[Slot<S>],
+    ) -> bool {
+        use bytemuck::{cast_slice, cast_slice_mut};
+        let one_byte = std::mem::size_of::<S>() == 1 && std::mem::size_of::<P>() == 1;
+        if L::BITS != 16 || !one_byte || slots.iter().any(|s| !s.rgb.is_empty()) {
+            return false;
+        }
+        let (wp, row) = (g.wp, o..o + g.wp);
+        let st = avx512::StateRow {
+            best: cast_slice_mut(&mut self.best[row.clone()]),
+            plane: cast_slice_mut(&mut self.plane[row.clone()]),
+            aif: cast_slice_mut(&mut self.aif[row.clone()]),
+            left: cast_slice_mut(&mut self.left[row.clone()]),
+            right: cast_slice_mut(&mut self.right[row.clone()]),
+            prev: cast_slice_mut(&mut self.prev[row.clone()]),
+            sum_lo: cast_slice_mut(&mut self.sum_lo[row.clone()]),
+            sum_hi: cast_slice_mut(&mut self.sum_hi[row]),
+        };
+        let mut batch = avx512::BatchRow {
+            n: slots.len(),
+            iqm: cast_slice(&self.iqm[..slots.len() * wp]),
+            src: [&[]; BATCH],
+            plane: [0; BATCH],
+            nb: [Neighbour::None; BATCH],
+        };
+        for (s, slot) in slots.iter().enumerate() {
+            let at = y * g.pw() + g.r;
+            batch.src[s] = cast_slice(&slot.samples[at..at + wp]);
+            batch.plane[s] = slot.plane;
+            batch.nb[s] = slot.nb;
+        }
+        // SAFETY: only `process_avx512` asks for this path, and it runs only on
+        // CPUs that report AVX-512 F and BW.
+        unsafe { avx512::select_row(st, &batch) };
+        true
+    }
+
     /// [`Band::finalize`] compiled for the vector extension the CPU has.
     fn finalize_dispatch(
         &self,
@@ -653,8 +742,10 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             // to the pool and back for every frame.
             for (y, row) in slot.samples.chunks_mut(g.pw()).enumerate() {
                 fill(&mut row[g.r..g.r + g.w], &mut [], y);
-                pad(row);
             }
+            // Padded in a pass of its own: reading a row's ends right after
+            // its copy waited for the copy's stores (90 % of the push).
+            slot.samples.chunks_mut(g.pw()).for_each(pad);
         } else {
             // Luma is worth spreading over the threads.
             slot.samples
@@ -781,7 +872,7 @@ impl<P> OutputsMut<'_, P> {
 }
 
 /// A pixel of the AIF store: u8, u16, or packed RGB in a u32.
-trait Pix: Copy + Default + Send + Sync + 'static {
+trait Pix: bytemuck::Pod + Default + Send + Sync {
     /// `if mask != 0 { new } else { old }`, written as bit operations so that
     /// the loop vectorises; `mask` is all ones or all zeros.
     fn blend(mask: u32, new: Self, old: Self) -> Self;
@@ -858,17 +949,17 @@ fn pick<L: Lane>(m: L, a: L, b: L) -> L {
     L::or(L::and(m, a), L::and(L::not(m), b))
 }
 
-/// The running max-focus selection over one block, branch-free (the CPU twin
-/// of `select.wgsl`): frame k wins where `IQM > best`, or `IQM = best` and
-/// `k < k*` (lowest plane wins ties, so the order of pushes does not matter).
-/// It also keeps the focus values beside the best plane (`left` at k*−1,
-/// `right` at k*+1) when frames arrive in plane order, and the running focus
-/// sum for the confidence. Everything but the AIF runs in one lane width,
-/// which is what lets the loop vectorise as one.
+/// The running max-focus selection of one frame over one block, branch-free
+/// (the CPU twin of `select.wgsl`): frame k wins where `IQM > best`, or
+/// `IQM = best` and `k < k*` (lowest plane wins ties, so the order of pushes
+/// does not matter). It also keeps the focus values beside the best plane
+/// (`left` at k*−1, `right` at k*+1) when frames arrive in plane order, and the
+/// running focus sum for the confidence. Everything but the AIF runs in one
+/// lane width, which is what lets the loop vectorise as one.
 #[inline(always)]
-fn select_block<L: Lane, P: Pix>(
+fn select_block<L: Lane, P: Pix, Q: Widen>(
     iqm: &[L; BLOCK],
-    src: &[P; BLOCK],
+    src: &[Q; BLOCK],
     st: StateBlock<'_, L, P>,
     plane: u32,
     nb: Neighbour,
@@ -923,7 +1014,7 @@ fn select_block<L: Lane, P: Pix>(
     let mut aif = *st.aif;
     for i in 0..BLOCK {
         let m = if best_plane[i] == k { u32::MAX } else { 0 };
-        aif[i] = P::blend(m, src[i], aif[i]);
+        aif[i] = P::blend(m, P::from_u32(src[i].to_u32()), aif[i]);
     }
     *st.aif = aif;
     *st.prev = *iqm;

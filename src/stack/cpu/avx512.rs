@@ -1,0 +1,194 @@
+//! The two hot loops of the 8-bit grey engine with u16 lanes (Gray8 with the
+//! paper's radii, the benchmark case), hand-written for AVX-512BW: D of paper
+//! A Eq. (1) for r = 1, and the running max-focus selection.
+//!
+//! Why by hand, when the rest of the engine is left to the autovectoriser:
+//! - D: LLVM takes `u8::abs_diff` byte-wide in half registers and widens each
+//!   of the eight differences before adding (about 80 operations per 64
+//!   pixels); widening the nine samples once and taking `|c − n|` as
+//!   `vpsubw` + `vpabsw` is about 46, and LLVM narrows any portable spelling
+//!   of that back to bytes.
+//! - The selection: [`super::select_block`] is the same selection for the
+//!   autovectoriser, and LLVM keeps its state in memory, one frame at a time,
+//!   blending with masked stores. Run over a whole batch per block, those
+//!   masked stores are read back at once, and the store forwarding they
+//!   defeat costs more than the batching saves. Here the block's state (best
+//!   value, k*, both neighbours, the previous value, the focus sum) lives in
+//!   15 zmm registers for the whole batch: loaded and stored once per batch
+//!   instead of once per frame.
+//!
+//! Both are bit-identical to the portable paths; the proptests check them
+//! against the reference like every other path (`ALLFOCUS_SIMD=avx2` selects
+//! the portable code on an AVX-512 machine).
+
+use std::arch::x86_64::*;
+
+use super::{BATCH, BLOCK};
+use crate::stack::Neighbour;
+
+/// One row of a band's sweep state, `wp` lanes wide.
+pub(super) struct StateRow<'a> {
+    pub best: &'a mut [u16],
+    pub plane: &'a mut [u16],
+    pub aif: &'a mut [u8],
+    pub left: &'a mut [u16],
+    pub right: &'a mut [u16],
+    pub prev: &'a mut [u16],
+    pub sum_lo: &'a mut [u16],
+    pub sum_hi: &'a mut [u16],
+}
+
+/// The batch's frames at one row: their IQM (`n` rows of `wp` lanes, one per
+/// frame), their samples, planes and neighbours.
+pub(super) struct BatchRow<'a> {
+    pub n: usize,
+    pub iqm: &'a [u16],
+    pub src: [&'a [u8]; BATCH],
+    pub plane: [u32; BATCH],
+    pub nb: [Neighbour; BATCH],
+}
+
+/// Lanes per zmm register of u16.
+const HALF: usize = BLOCK / 2;
+
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn load16(s: &[u16], at: usize) -> __m512i {
+    let s = &s[at..at + HALF];
+    // SAFETY: `s` holds 32 u16, 64 bytes; the load is unaligned.
+    unsafe { _mm512_loadu_si512(s.as_ptr().cast()) }
+}
+
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn store16(s: &mut [u16], at: usize, v: __m512i) {
+    let s = &mut s[at..at + HALF];
+    // SAFETY: as in `load16`.
+    unsafe { _mm512_storeu_si512(s.as_mut_ptr().cast(), v) }
+}
+
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn load8(s: &[u8], at: usize) -> __m512i {
+    let s = &s[at..at + BLOCK];
+    // SAFETY: `s` holds 64 bytes; the load is unaligned.
+    unsafe { _mm512_loadu_si512(s.as_ptr().cast()) }
+}
+
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn store8(s: &mut [u8], at: usize, v: __m512i) {
+    let s = &mut s[at..at + BLOCK];
+    // SAFETY: as in `load8`.
+    unsafe { _mm512_storeu_si512(s.as_mut_ptr().cast(), v) }
+}
+
+/// [`super::select_block`] for every frame of `batch`, over one state row;
+/// bit-identical to running it frame by frame.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(super) fn select_row(st: StateRow<'_>, batch: &BatchRow<'_>) {
+    let wp = st.best.len();
+    let ones = _mm512_set1_epi16(-1);
+    let one = _mm512_set1_epi16(1);
+    for x0 in (0..wp).step_by(BLOCK) {
+        let at = [x0, x0 + HALF];
+        let mut best = at.map(|a| load16(st.best, a));
+        let mut plane = at.map(|a| load16(st.plane, a));
+        let mut left = at.map(|a| load16(st.left, a));
+        let mut right = at.map(|a| load16(st.right, a));
+        let mut prev = at.map(|a| load16(st.prev, a));
+        let mut sum_lo = at.map(|a| load16(st.sum_lo, a));
+        let mut sum_hi = at.map(|a| load16(st.sum_hi, a));
+        let mut aif = load8(st.aif, x0);
+        for s in 0..batch.n {
+            let (k, nb) = (batch.plane[s], batch.nb[s]);
+            let kv = _mm512_set1_epi16(k as u16 as i16);
+            // The best plane before this frame was the previous frame's (k ∓ 1).
+            let was_best = match nb {
+                Neighbour::Below => k.wrapping_sub(1),
+                Neighbour::Above => k.wrapping_add(1),
+                Neighbour::None => u32::MAX,
+            };
+            let was_best = _mm512_set1_epi16(was_best as u16 as i16);
+            let in_order = nb != Neighbour::None;
+            let mut is_new_best = 0u64;
+            for h in 0..2 {
+                let v = load16(batch.iqm, s * wp + at[h]);
+                // Greater, or equal on a lower plane.
+                let b = _mm512_cmpgt_epu16_mask(v, best[h])
+                    | (_mm512_cmpeq_epu16_mask(v, best[h]) & _mm512_cmplt_epu16_mask(kv, plane[h]));
+                best[h] = _mm512_mask_mov_epi16(best[h], b, v);
+                plane[h] = _mm512_mask_mov_epi16(plane[h], b, kv);
+                // The sum's low half wraps exactly when it becomes smaller than `v`.
+                let lo = _mm512_add_epi16(sum_lo[h], v);
+                let carry = _mm512_cmplt_epu16_mask(lo, v);
+                sum_hi[h] = _mm512_mask_add_epi16(sum_hi[h], carry, sum_hi[h], one);
+                sum_lo[h] = lo;
+                // A new best has not seen its other side yet; out of order, no
+                // neighbour is known.
+                let (before, prev_best) = if in_order {
+                    (prev[h], _mm512_cmpeq_epu16_mask(plane[h], was_best))
+                } else {
+                    (ones, 0)
+                };
+                let (towards_prev, towards_this) = if nb == Neighbour::Above {
+                    (&mut right[h], &mut left[h])
+                } else {
+                    (&mut left[h], &mut right[h])
+                };
+                *towards_prev = _mm512_mask_mov_epi16(*towards_prev, b, before);
+                let kept = _mm512_mask_mov_epi16(*towards_this, prev_best, v);
+                *towards_this = _mm512_mask_mov_epi16(kept, b, ones);
+                prev[h] = v;
+                is_new_best |= (_mm512_cmpeq_epu16_mask(plane[h], kv) as u64) << (HALF * h);
+            }
+            aif = _mm512_mask_mov_epi8(aif, is_new_best, load8(batch.src[s], x0));
+        }
+        for h in 0..2 {
+            store16(st.best, at[h], best[h]);
+            store16(st.plane, at[h], plane[h]);
+            store16(st.left, at[h], left[h]);
+            store16(st.right, at[h], right[h]);
+            store16(st.prev, at[h], prev[h]);
+            store16(st.sum_lo, at[h], sum_lo[h]);
+            store16(st.sum_hi, at[h], sum_hi[h]);
+        }
+        store8(st.aif, x0, aif);
+    }
+}
+
+/// Sixteen-bit lanes of 32 samples at `s[at..at + 32]`, zero-extended.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn load_widened(s: &[u8], at: usize) -> __m512i {
+    let s = &s[at..at + HALF];
+    // SAFETY: `s` holds 32 bytes; the load is unaligned.
+    _mm512_cvtepu8_epi16(unsafe { _mm256_loadu_si256(s.as_ptr().cast()) })
+}
+
+/// One D row entering the running vertical area sum, for r = 1 (the CPU twin
+/// of `iqm.wgsl`'s inner sum, like [`super::disp_block`]): with `rows` the
+/// padded sample rows y−1, y, y+1 (clamped), `d = Σ |I(x,y) − I(x+p,y+q)|`
+/// over the 3×3 neighbourhood, then `vs += d − ring` (`− ring` only where
+/// `leaving`) and `ring = d`, for every lane of `vs`.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(super) fn disp_row_r1(rows: [&[u8]; 3], ring: &mut [u16], vs: &mut [u16], leaving: bool) {
+    for x0 in (0..vs.len()).step_by(HALF) {
+        let c = load_widened(rows[1], x0 + 1);
+        let mut d = _mm512_setzero_si512();
+        for (q, row) in rows.iter().enumerate() {
+            for p in 0..3 {
+                if (q, p) != (1, 1) {
+                    let n = load_widened(row, x0 + p);
+                    d = _mm512_add_epi16(d, _mm512_abs_epi16(_mm512_sub_epi16(c, n)));
+                }
+            }
+        }
+        let mut v = _mm512_add_epi16(load16(vs, x0), d);
+        if leaving {
+            v = _mm512_sub_epi16(v, load16(ring, x0));
+        }
+        store16(vs, x0, v);
+        store16(ring, x0, d);
+    }
+}
