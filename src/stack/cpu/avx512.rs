@@ -157,38 +157,56 @@ pub(super) fn select_row(st: StateRow<'_>, batch: &BatchRow<'_>) {
     }
 }
 
-/// Sixteen-bit lanes of 32 samples at `s[at..at + 32]`, zero-extended.
-#[inline]
-#[target_feature(enable = "avx512f,avx512bw")]
-fn load_widened(s: &[u8], at: usize) -> __m512i {
-    let s = &s[at..at + HALF];
-    // SAFETY: `s` holds 32 bytes; the load is unaligned.
-    _mm512_cvtepu8_epi16(unsafe { _mm256_loadu_si256(s.as_ptr().cast()) })
-}
-
 /// One D row entering the running vertical area sum, for r = 1 (the CPU twin
 /// of `iqm.wgsl`'s inner sum, like [`super::disp_block`]): with `rows` the
 /// padded sample rows y−1, y, y+1 (clamped), `d = Σ |I(x,y) − I(x+p,y+q)|`
 /// over the 3×3 neighbourhood, then `vs += d − ring` (`− ring` only where
 /// `leaving`) and `ring = d`, for every lane of `vs`.
+///
+/// The eight differences are taken on bytes, 64 pixels at a time, and summed
+/// in pairs into 16 bits by `vpmaddubsw` on the pairs interleaved (`vpunpck*bw`
+/// works within 128-bit lanes, so the sums come out in two registers of
+/// interleaved quarters, put back in pixel order by one `vpermt2q` each).
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(super) fn disp_row_r1(rows: [&[u8]; 3], ring: &mut [u16], vs: &mut [u16], leaving: bool) {
-    for x0 in (0..vs.len()).step_by(HALF) {
-        let c = load_widened(rows[1], x0 + 1);
-        let mut d = _mm512_setzero_si512();
-        for (q, row) in rows.iter().enumerate() {
-            for p in 0..3 {
-                if (q, p) != (1, 1) {
-                    let n = load_widened(row, x0 + p);
-                    d = _mm512_add_epi16(d, _mm512_abs_epi16(_mm512_sub_epi16(c, n)));
-                }
+    const NEIGHBOURS: [(usize, usize); 8] = [
+        (0, 0),
+        (0, 1),
+        (0, 2),
+        (1, 0),
+        (1, 2),
+        (2, 0),
+        (2, 1),
+        (2, 2),
+    ];
+    let ones = _mm512_set1_epi8(1);
+    let first = _mm512_set_epi64(11, 10, 3, 2, 9, 8, 1, 0);
+    let second = _mm512_set_epi64(15, 14, 7, 6, 13, 12, 5, 4);
+    for x0 in (0..vs.len()).step_by(BLOCK) {
+        let c = load8(rows[1], x0 + 1);
+        let mut diff = [_mm512_setzero_si512(); 8];
+        for (d, &(q, p)) in diff.iter_mut().zip(&NEIGHBOURS) {
+            let n = load8(rows[q], x0 + p);
+            *d = _mm512_sub_epi8(_mm512_max_epu8(c, n), _mm512_min_epu8(c, n));
+        }
+        let (mut lo, mut hi) = (_mm512_setzero_si512(), _mm512_setzero_si512());
+        for pair in diff.chunks_exact(2) {
+            let (a, b) = (pair[0], pair[1]);
+            lo = _mm512_add_epi16(lo, _mm512_maddubs_epi16(_mm512_unpacklo_epi8(a, b), ones));
+            hi = _mm512_add_epi16(hi, _mm512_maddubs_epi16(_mm512_unpackhi_epi8(a, b), ones));
+        }
+        let d = [
+            _mm512_permutex2var_epi64(lo, first, hi),
+            _mm512_permutex2var_epi64(lo, second, hi),
+        ];
+        for (h, d) in d.into_iter().enumerate() {
+            let at = x0 + HALF * h;
+            let mut v = _mm512_add_epi16(load16(vs, at), d);
+            if leaving {
+                v = _mm512_sub_epi16(v, load16(ring, at));
             }
+            store16(vs, at, v);
+            store16(ring, at, d);
         }
-        let mut v = _mm512_add_epi16(load16(vs, x0), d);
-        if leaving {
-            v = _mm512_sub_epi16(v, load16(ring, x0));
-        }
-        store16(vs, x0, v);
-        store16(ring, x0, d);
     }
 }
