@@ -391,6 +391,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
         let (a, wp, n_ring) = (g.a, g.wp, 2 * g.a as isize + 1);
         let y0 = self.y0 as isize;
         let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
+        // The hand-written kernels: u16 lanes, grey bytes, IQM, AVX-512.
+        let fast = avx512 && Self::avx512_applies(slots);
         for y in self.y0..self.y1 {
             for (s, slot) in slots.iter().enumerate() {
                 let iqm_row = &mut self.iqm[s * wp..(s + 1) * wp];
@@ -407,21 +409,24 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     };
                     for vy in entering {
                         let yc = g.clamp_row(vy);
-                        for (q, row) in rows.iter_mut().enumerate().take(2 * g.r + 1) {
-                            let yy = g.clamp_row(yc as isize + q as isize - g.r as isize);
-                            *row = &slot.samples[yy * g.pw()..(yy + 1) * g.pw()];
-                        }
                         let at = vy.rem_euclid(n_ring) as usize * wp;
                         let leaving = y != self.y0;
+                        let row_at = |q: usize| {
+                            let yy = g.clamp_row(yc as isize + q as isize - g.r as isize);
+                            &slot.samples[yy * g.pw()..(yy + 1) * g.pw()]
+                        };
                         #[cfg(target_arch = "x86_64")]
-                        if avx512 && g.r == 1 && L::BITS == 16 && std::mem::size_of::<S>() == 1 {
+                        if fast && g.r == 1 {
                             use bytemuck::{cast_slice, cast_slice_mut};
-                            let rows = [0, 1, 2].map(|q| cast_slice(rows[q]));
+                            let rows = [0, 1, 2].map(|q| cast_slice(row_at(q)));
                             let ring = cast_slice_mut(&mut ring[at..at + wp]);
-                            // SAFETY: only `process_avx512` sets `avx512`, and it
+                            // SAFETY: `fast` is only set in `process_avx512`, which
                             // runs only on CPUs that report AVX-512 F and BW.
                             unsafe { avx512::disp_row_r1(rows, ring, cast_slice_mut(vs), leaving) };
                             continue;
+                        }
+                        for (q, row) in rows.iter_mut().enumerate().take(2 * g.r + 1) {
+                            *row = row_at(q);
                         }
                         for x0 in (0..wp).step_by(BLOCK) {
                             let d: [L; BLOCK] = disp_block(&rows[..=2 * g.r], g.r, x0);
@@ -440,7 +445,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     vsum[a + g.w..a + g.w + a]
                         .iter_mut()
                         .for_each(|v| *v = last);
-                    area_sum_row(vsum, a, &mut self.area_scratch, iqm_row);
+                    // The fast selection sums the area's rows itself.
+                    if !fast {
+                        area_sum_row(vsum, a, &mut self.area_scratch, iqm_row);
+                    }
                 } else {
                     // A measure computed ahead into a map (all but IQM).
                     for (o, &v) in iqm_row.iter_mut().zip(&slot.map[y * g.w..(y + 1) * g.w]) {
@@ -448,19 +456,17 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     }
                 }
             }
-            // The selection, one block at a time through every frame of the
-            // batch.
+            // The selection of every frame of the batch.
             let o = (y - self.y0) * wp;
             #[cfg(target_arch = "x86_64")]
-            if avx512 && self.select_row_avx512(g, o, y, slots) {
+            if fast {
+                self.select_row_avx512(g, o, y, slots);
                 continue;
             }
-            #[cfg(not(target_arch = "x86_64"))]
-            let _ = avx512;
-            for x0 in (0..wp).step_by(BLOCK) {
-                for (s, slot) in slots.iter().enumerate() {
+            for (s, slot) in slots.iter().enumerate() {
+                let (k, nb) = (slot.plane, slot.nb);
+                for x0 in (0..wp).step_by(BLOCK) {
                     let iqm: [L; BLOCK] = *block(&self.iqm, s * wp + x0);
-                    let (k, nb) = (slot.plane, slot.nb);
                     // The AIF's source pixels are read in the blend itself: a
                     // copy loop of their own was left to byte inserts.
                     if slot.rgb.is_empty() {
@@ -477,24 +483,22 @@ impl<L: Lane, P: Pix> Band<L, P> {
 }
 
 impl<L: Lane, P: Pix> Band<L, P> {
-    /// Runs state row `o` (image row `y`) through [`avx512::select_row`]
-    /// if this engine is the one it is written for: u16 lanes, 8-bit grey
-    /// samples and AIF. Returns whether it did. Only for CPUs with AVX-512BW.
+    /// Whether the hand-written AVX-512 kernels are written for this engine and
+    /// batch: u16 lanes, 8-bit grey samples and AIF, the IQM.
+    fn avx512_applies<S: Sample>(slots: &[Slot<S>]) -> bool {
+        let one_byte = std::mem::size_of::<S>() == 1 && std::mem::size_of::<P>() == 1;
+        let iqm_grey = slots.iter().all(|s| s.rgb.is_empty() && s.map.is_empty());
+        L::BITS == 16 && one_byte && iqm_grey
+    }
+
+    /// Runs state row `o` (image row `y`) through [`avx512::select_row`], the
+    /// area sums of the batch's vertical sums taken on the way. Only where
+    /// [`Band::avx512_applies`], and only on CPUs with AVX-512 F and BW.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn select_row_avx512<S: Sample>(
-        &mut self,
-        g: Geometry,
-        o: usize,
-        y: usize,
-        slots: &[Slot<S>],
-    ) -> bool {
+    fn select_row_avx512<S: Sample>(&mut self, g: Geometry, o: usize, y: usize, slots: &[Slot<S>]) {
         use bytemuck::{cast_slice, cast_slice_mut};
-        let one_byte = std::mem::size_of::<S>() == 1 && std::mem::size_of::<P>() == 1;
-        if L::BITS != 16 || !one_byte || slots.iter().any(|s| !s.rgb.is_empty()) {
-            return false;
-        }
-        let (wp, row) = (g.wp, o..o + g.wp);
+        let row = o..o + g.wp;
         let st = avx512::StateRow {
             best: cast_slice_mut(&mut self.best[row.clone()]),
             plane: cast_slice_mut(&mut self.plane[row.clone()]),
@@ -507,21 +511,22 @@ impl<L: Lane, P: Pix> Band<L, P> {
         };
         let mut batch = avx512::BatchRow {
             n: slots.len(),
-            iqm: cast_slice(&self.iqm[..slots.len() * wp]),
+            window: 2 * g.a + 1,
+            vsum: [&[]; BATCH],
             src: [&[]; BATCH],
             plane: [0; BATCH],
             nb: [Neighbour::None; BATCH],
         };
         for (s, slot) in slots.iter().enumerate() {
             let at = y * g.pw() + g.r;
-            batch.src[s] = cast_slice(&slot.samples[at..at + wp]);
+            batch.vsum[s] = cast_slice(&self.vsum[s]);
+            batch.src[s] = cast_slice(&slot.samples[at..at + g.wp]);
             batch.plane[s] = slot.plane;
             batch.nb[s] = slot.nb;
         }
-        // SAFETY: only `process_avx512` asks for this path, and it runs only on
-        // CPUs that report AVX-512 F and BW.
+        // SAFETY: the caller's `fast` is only set in `process_avx512`, which
+        // runs only on CPUs that report AVX-512 F and BW.
         unsafe { avx512::select_row(st, &batch) };
-        true
     }
 
     /// [`Band::finalize`] compiled for the vector extension the CPU has.

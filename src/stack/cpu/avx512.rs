@@ -38,11 +38,13 @@ pub(super) struct StateRow<'a> {
     pub sum_hi: &'a mut [u16],
 }
 
-/// The batch's frames at one row: their IQM (`n` rows of `wp` lanes, one per
-/// frame), their samples, planes and neighbours.
+/// The batch's frames at one row: the vertical area sums their IQM is the
+/// horizontal `window`-wide sum of (`wp + window − 1` lanes, edge-clamped),
+/// their samples, planes and neighbours.
 pub(super) struct BatchRow<'a> {
     pub n: usize,
-    pub iqm: &'a [u16],
+    pub window: usize,
+    pub vsum: [&'a [u16]; BATCH],
     pub src: [&'a [u8]; BATCH],
     pub plane: [u32; BATCH],
     pub nb: [Neighbour; BATCH],
@@ -83,10 +85,23 @@ fn store8(s: &mut [u8], at: usize, v: __m512i) {
     unsafe { _mm512_storeu_si512(s.as_mut_ptr().cast(), v) }
 }
 
-/// [`super::select_block`] for every frame of `batch`, over one state row;
-/// bit-identical to running it frame by frame.
+/// [`super::area_sum_row`] and [`super::select_block`] for every frame of
+/// `batch`, over one state row; bit-identical to running them frame by frame.
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(super) fn select_row(st: StateRow<'_>, batch: &BatchRow<'_>) {
+    // The window's width known at compile time, so that its sum unrolls.
+    match batch.window {
+        5 => select_row_w::<5>(st, batch),
+        3 => select_row_w::<3>(st, batch),
+        _ => select_row_w::<0>(st, batch),
+    }
+}
+
+/// [`select_row`] for a window `W` wide, or `batch.window` wide where `W` is 0.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn select_row_w<const W: usize>(st: StateRow<'_>, batch: &BatchRow<'_>) {
+    let window = if W > 0 { W } else { batch.window };
     let wp = st.best.len();
     let ones = _mm512_set1_epi16(-1);
     let one = _mm512_set1_epi16(1);
@@ -113,7 +128,12 @@ pub(super) fn select_row(st: StateRow<'_>, batch: &BatchRow<'_>) {
             let in_order = nb != Neighbour::None;
             let mut is_new_best = 0u64;
             for h in 0..2 {
-                let v = load16(batch.iqm, s * wp + at[h]);
+                // The IQM: the horizontal half of the separable area sum.
+                let vsum = &batch.vsum[s][at[h]..at[h] + HALF + window - 1];
+                let mut v = load16(vsum, 0);
+                for j in 1..window {
+                    v = _mm512_add_epi16(v, load16(vsum, j));
+                }
                 // Greater, or equal on a lower plane.
                 let b = _mm512_cmpgt_epu16_mask(v, best[h])
                     | (_mm512_cmpeq_epu16_mask(v, best[h]) & _mm512_cmplt_epu16_mask(kv, plane[h]));
