@@ -418,7 +418,12 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         #[cfg(target_arch = "x86_64")]
                         if fast && g.r == 1 {
                             use bytemuck::{cast_slice, cast_slice_mut};
-                            let rows = [0, 1, 2].map(|q| cast_slice(row_at(q)));
+                            let rows = [row_at(0), row_at(1), row_at(2)];
+                            let rows = [
+                                cast_slice(rows[0]),
+                                cast_slice(rows[1]),
+                                cast_slice(rows[2]),
+                            ];
                             let ring = cast_slice_mut(&mut ring[at..at + wp]);
                             // SAFETY: `fast` is only set in `process_avx512`, which
                             // runs only on CPUs that report AVX-512 F and BW.

@@ -107,13 +107,10 @@ fn select_row_w<const W: usize>(st: StateRow<'_>, batch: &BatchRow<'_>) {
     let one = _mm512_set1_epi16(1);
     for x0 in (0..wp).step_by(BLOCK) {
         let at = [x0, x0 + HALF];
-        let mut best = at.map(|a| load16(st.best, a));
-        let mut plane = at.map(|a| load16(st.plane, a));
-        let mut left = at.map(|a| load16(st.left, a));
-        let mut right = at.map(|a| load16(st.right, a));
-        let mut prev = at.map(|a| load16(st.prev, a));
-        let mut sum_lo = at.map(|a| load16(st.sum_lo, a));
-        let mut sum_hi = at.map(|a| load16(st.sum_hi, a));
+        let pair = |s: &[u16]| [load16(s, at[0]), load16(s, at[1])];
+        let (mut best, mut plane) = (pair(st.best), pair(st.plane));
+        let (mut left, mut right, mut prev) = (pair(st.left), pair(st.right), pair(st.prev));
+        let (mut sum_lo, mut sum_hi) = (pair(st.sum_lo), pair(st.sum_hi));
         let mut aif = load8(st.aif, x0);
         for s in 0..batch.n {
             let (k, nb) = (batch.plane[s], batch.nb[s]);
@@ -126,6 +123,13 @@ fn select_row_w<const W: usize>(st: StateRow<'_>, batch: &BatchRow<'_>) {
             };
             let was_best = _mm512_set1_epi16(was_best as u16 as i16);
             let in_order = nb != Neighbour::None;
+            // `left` is the neighbour the previous frame was, `right` the one
+            // this frame becomes while the best plane stays the previous one:
+            // swapped around a down-sweep's frame (register renames).
+            let down = nb == Neighbour::Above;
+            if down {
+                std::mem::swap(&mut left, &mut right);
+            }
             let mut is_new_best = 0u64;
             for h in 0..2 {
                 // The IQM: the horizontal half of the separable area sum.
@@ -151,16 +155,14 @@ fn select_row_w<const W: usize>(st: StateRow<'_>, batch: &BatchRow<'_>) {
                 } else {
                     (ones, 0)
                 };
-                let (towards_prev, towards_this) = if nb == Neighbour::Above {
-                    (&mut right[h], &mut left[h])
-                } else {
-                    (&mut left[h], &mut right[h])
-                };
-                *towards_prev = _mm512_mask_mov_epi16(*towards_prev, b, before);
-                let kept = _mm512_mask_mov_epi16(*towards_this, prev_best, v);
-                *towards_this = _mm512_mask_mov_epi16(kept, b, ones);
+                left[h] = _mm512_mask_mov_epi16(left[h], b, before);
+                let kept = _mm512_mask_mov_epi16(right[h], prev_best, v);
+                right[h] = _mm512_mask_mov_epi16(kept, b, ones);
                 prev[h] = v;
                 is_new_best |= (_mm512_cmpeq_epu16_mask(plane[h], kv) as u64) << (HALF * h);
+            }
+            if down {
+                std::mem::swap(&mut left, &mut right);
             }
             aif = _mm512_mask_mov_epi8(aif, is_new_best, load8(batch.src[s], x0));
         }
