@@ -124,6 +124,25 @@ impl SimCamera {
     }
 }
 
+/// Puts the calling thread in the real-time FIFO class at a low real-time
+/// priority (10 of 1–99), as acquisition software runs a camera callback.
+/// Returns whether it was granted; it needs CAP_SYS_NICE (or root) on Linux
+/// and is never granted elsewhere. The thread only copies and then sleeps, so
+/// it takes a few per cent of a core; the kernel's real-time throttling
+/// (95 % of each second by default) bounds it in any case.
+pub fn raise_to_realtime() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 10 };
+        // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        false
+    }
+}
+
 /// Sleeps until shortly before `deadline`, then spins.
 pub fn pace_until(deadline: Instant) {
     const SPIN: Duration = Duration::from_micros(60);
@@ -163,6 +182,10 @@ pub struct LiveOptions {
     pub snapshot_every_s: f64,
     /// [`crate::acquire::AcquireConfig::idle_flush`].
     pub idle_flush: bool,
+    /// Run the camera thread at a real-time priority ([`raise_to_realtime`]),
+    /// as an acquisition app runs its camera callback, so that the stacker's
+    /// threads never preempt a `push` half-way.
+    pub realtime_camera: bool,
 }
 
 impl Default for LiveOptions {
@@ -176,6 +199,7 @@ impl Default for LiveOptions {
             ring_frames: None,
             warmup_sweeps: 2,
             idle_flush: true,
+            realtime_camera: true,
             snapshots: None,
             snapshot_every_s: 1.0,
         }
@@ -241,6 +265,9 @@ pub struct LiveReport {
     pub back_pressure: BackPressure,
     pub duplicates: Duplicates,
     pub idle_flush: bool,
+    /// Whether the camera thread ran at a real-time priority (asked for and
+    /// granted: it needs CAP_SYS_NICE or root on Linux).
+    pub realtime_camera: bool,
     pub ring_frames: usize,
     /// Wall time of the run, s.
     pub seconds: f64,
@@ -286,7 +313,8 @@ pub fn run(
     }
 
     std::thread::scope(|scope| {
-        let camera_thread = scope.spawn(move || -> Result<(Stats, Vec<f64>, u64, f64)> {
+        let camera_thread = scope.spawn(move || -> Result<(Stats, Vec<f64>, u64, f64, bool)> {
+            let realtime = opts.realtime_camera && raise_to_realtime();
             let mut pipeline = pipeline;
             let mut push_us = Vec::with_capacity(total as usize);
             let mut late = 0;
@@ -305,7 +333,7 @@ pub fn run(
             }
             let elapsed = start.elapsed().as_secs_f64();
             let stats = pipeline.shutdown()?;
-            Ok((stats, push_us, late, elapsed))
+            Ok((stats, push_us, late, elapsed, realtime))
         });
 
         let mut latency_ms = Vec::new();
@@ -330,9 +358,10 @@ pub fn run(
             }
             results.recycle(r.result);
         }
-        let (stats, mut push_us, late_frames, elapsed) = camera_thread
-            .join()
-            .map_err(|_| Error::Stopped("the camera thread panicked".into()))??;
+        let (stats, mut push_us, late_frames, elapsed, realtime_camera) =
+            camera_thread
+                .join()
+                .map_err(|_| Error::Stopped("the camera thread panicked".into()))??;
         if let Some(e) = snapshot_error {
             return Err(e);
         }
@@ -357,6 +386,7 @@ pub fn run(
             back_pressure: opts.back_pressure,
             duplicates: opts.duplicates,
             idle_flush: opts.idle_flush,
+            realtime_camera,
             ring_frames,
             seconds: elapsed,
             snapshots,

@@ -110,6 +110,11 @@ pub struct LiveArgs {
     /// default it works them off between frames, for latency).
     #[arg(long)]
     pub no_idle_flush: bool,
+    /// Leave the camera thread at the normal priority (by default it asks for
+    /// a real-time one, as acquisition software runs its camera callback;
+    /// `realtime_camera` in the JSON says whether it was granted).
+    #[arg(long)]
+    pub no_realtime_camera: bool,
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
@@ -151,6 +156,7 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
         snapshots: args.snapshots.clone(),
         snapshot_every_s: args.snapshot_every,
         idle_flush: !args.no_idle_flush,
+        realtime_camera: !args.no_realtime_camera,
         ..LiveOptions::default()
     };
     if args.find_max_fps {
@@ -260,12 +266,17 @@ fn print_summary(r: &LiveReport) {
         r.warmup_sweeps
     );
     say!(
-        "push: p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; ring high water {} of {}",
+        "push: p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; ring high water {} of {}; camera thread {}",
         r.push_us.p50,
         r.push_us.p99,
         r.push_us.max,
         r.stats.ring_high_water,
-        r.ring_frames
+        r.ring_frames,
+        if r.realtime_camera {
+            "real-time (SCHED_FIFO)"
+        } else {
+            "at normal priority"
+        }
     );
     if !r.snapshots.is_empty() {
         say!("{} snapshots written", r.snapshots.len());
