@@ -262,19 +262,21 @@ fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L
             cur[x] = prev[x].wadd(prev[x + half]);
         }
     }
-    for x0 in (0..n).step_by(BLOCK) {
-        let mut acc = [L::default(); BLOCK];
-        let mut offset = 0;
-        for j in (0..=levels).rev() {
-            if window >> j & 1 == 1 {
-                let t: &[L; BLOCK] = block(if j == 0 { v } else { &scratch[j - 1] }, x0 + offset);
-                for i in 0..BLOCK {
-                    acc[i] = acc[i].wadd(t[i]);
+    // The window's binary digits, one pass over the row each: a block-wise
+    // accumulator over a run-time number of terms stayed on the stack.
+    let mut offset = 0;
+    for j in (0..=levels).rev() {
+        if window >> j & 1 == 1 {
+            let t = &(if j == 0 { v } else { &scratch[j - 1] })[offset..offset + n];
+            if offset == 0 {
+                out.copy_from_slice(t);
+            } else {
+                for (o, &t) in out.iter_mut().zip(t) {
+                    *o = o.wadd(t);
                 }
-                offset += 1 << j;
             }
+            offset += 1 << j;
         }
-        *block_mut(out, x0) = acc;
     }
 }
 
@@ -417,17 +419,17 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         };
                         #[cfg(target_arch = "x86_64")]
                         if fast && g.r == 1 {
-                            use bytemuck::{cast_slice, cast_slice_mut};
+                            use bytemuck::cast_slice;
                             let rows = [row_at(0), row_at(1), row_at(2)];
                             let rows = [
                                 cast_slice(rows[0]),
                                 cast_slice(rows[1]),
                                 cast_slice(rows[2]),
                             ];
-                            let ring = cast_slice_mut(&mut ring[at..at + wp]);
+                            let ring = &mut ring[at..at + wp];
                             // SAFETY: `fast` is only set in `process_avx512`, which
                             // runs only on CPUs that report AVX-512 F and BW.
-                            unsafe { avx512::disp_row_r1(rows, ring, cast_slice_mut(vs), leaving) };
+                            unsafe { avx512::disp_row_r1(rows, ring, vs, leaving) };
                             continue;
                         }
                         for (q, row) in rows.iter_mut().enumerate().take(2 * g.r + 1) {
@@ -450,8 +452,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     vsum[a + g.w..a + g.w + a]
                         .iter_mut()
                         .for_each(|v| *v = last);
-                    // The fast selection sums the area's rows itself.
-                    if !fast {
+                    // The fast selection of u16 lanes sums the area's rows itself.
+                    if !fast || L::BITS != 16 {
                         area_sum_row(vsum, a, &mut self.area_scratch, iqm_row);
                     }
                 } else {
@@ -489,49 +491,65 @@ impl<L: Lane, P: Pix> Band<L, P> {
 
 impl<L: Lane, P: Pix> Band<L, P> {
     /// Whether the hand-written AVX-512 kernels are written for this engine and
-    /// batch: u16 lanes, 8-bit grey samples and AIF, the IQM.
+    /// batch: 8-bit grey samples and AIF, the IQM.
     fn avx512_applies<S: Sample>(slots: &[Slot<S>]) -> bool {
         let one_byte = std::mem::size_of::<S>() == 1 && std::mem::size_of::<P>() == 1;
         let iqm_grey = slots.iter().all(|s| s.rgb.is_empty() && s.map.is_empty());
-        L::BITS == 16 && one_byte && iqm_grey
+        one_byte && iqm_grey
     }
 
-    /// Runs state row `o` (image row `y`) through [`avx512::select_row`], the
-    /// area sums of the batch's vertical sums taken on the way. Only where
+    /// Runs state row `o` (image row `y`) through the AVX-512 selection: u16
+    /// lanes from the batch's vertical sums (the area's horizontal sums taken
+    /// on the way), u32 lanes from its IQM rows. Only where
     /// [`Band::avx512_applies`], and only on CPUs with AVX-512 F and BW.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     fn select_row_avx512<S: Sample>(&mut self, g: Geometry, o: usize, y: usize, slots: &[Slot<S>]) {
-        use bytemuck::{cast_slice, cast_slice_mut};
-        let row = o..o + g.wp;
-        let st = avx512::StateRow {
-            best: cast_slice_mut(&mut self.best[row.clone()]),
-            plane: cast_slice_mut(&mut self.plane[row.clone()]),
-            aif: cast_slice_mut(&mut self.aif[row.clone()]),
-            left: cast_slice_mut(&mut self.left[row.clone()]),
-            right: cast_slice_mut(&mut self.right[row.clone()]),
-            prev: cast_slice_mut(&mut self.prev[row.clone()]),
-            sum_lo: cast_slice_mut(&mut self.sum_lo[row.clone()]),
-            sum_hi: cast_slice_mut(&mut self.sum_hi[row]),
-        };
-        let mut batch = avx512::BatchRow {
-            n: slots.len(),
-            window: 2 * g.a + 1,
-            vsum: [&[]; BATCH],
-            src: [&[]; BATCH],
-            plane: [0; BATCH],
-            nb: [Neighbour::None; BATCH],
-        };
-        for (s, slot) in slots.iter().enumerate() {
-            let at = y * g.pw() + g.r;
-            batch.vsum[s] = cast_slice(&self.vsum[s]);
-            batch.src[s] = cast_slice(&slot.samples[at..at + g.wp]);
-            batch.plane[s] = slot.plane;
-            batch.nb[s] = slot.nb;
+        use bytemuck::{cast_slice, cast_slice_mut as cast};
+        let (wp, row) = (g.wp, o..o + g.wp);
+        // The band's lanes `L` seen as the kernel's (u16 or u32: the same type).
+        macro_rules! kernel {
+            ($lane:ty, $select:path, $rows:expr, $window:expr) => {{
+                let mut batch = avx512::BatchRow::<$lane> {
+                    n: slots.len(),
+                    window: $window,
+                    rows: [&[]; BATCH],
+                    src: [&[]; BATCH],
+                    plane: [0; BATCH],
+                    nb: [Neighbour::None; BATCH],
+                };
+                for (s, slot) in slots.iter().enumerate() {
+                    let at = y * g.pw() + g.r;
+                    batch.rows[s] = cast_slice($rows(s));
+                    batch.src[s] = cast_slice(&slot.samples[at..at + wp]);
+                    batch.plane[s] = slot.plane;
+                    batch.nb[s] = slot.nb;
+                }
+                let st = avx512::StateRow::<$lane> {
+                    best: cast(&mut self.best[row.clone()]),
+                    plane: cast(&mut self.plane[row.clone()]),
+                    aif: cast(&mut self.aif[row.clone()]),
+                    left: cast(&mut self.left[row.clone()]),
+                    right: cast(&mut self.right[row.clone()]),
+                    prev: cast(&mut self.prev[row.clone()]),
+                    sum_lo: cast(&mut self.sum_lo[row.clone()]),
+                    sum_hi: cast(&mut self.sum_hi[row.clone()]),
+                };
+                // SAFETY: the caller's `fast` is only set in `process_avx512`,
+                // which runs only on CPUs that report AVX-512 F and BW.
+                unsafe { $select(st, &batch) }
+            }};
         }
-        // SAFETY: the caller's `fast` is only set in `process_avx512`, which
-        // runs only on CPUs that report AVX-512 F and BW.
-        unsafe { avx512::select_row(st, &batch) };
+        if L::BITS == 16 {
+            kernel!(u16, avx512::select_row16, |s| &self.vsum[s], 2 * g.a + 1)
+        } else {
+            kernel!(
+                u32,
+                avx512::select_row32,
+                |s| &self.iqm[s * wp..(s + 1) * wp],
+                1
+            )
+        }
     }
 
     /// [`Band::finalize`] compiled for the vector extension the CPU has.
