@@ -48,13 +48,17 @@ fn iqm_by_hand() {
 
 #[test]
 fn height_without_division_is_exact() {
-    use allfocus::stack::{height_by_scale, height_of};
-    for n in [
-        1u32, 2, 3, 7, 30, 60, 90, 180, 255, 256, 257, 1000, 4097, 65534, 65535,
-    ] {
-        let scale = 256.0 / n as f64;
+    use allfocus::stack::{height_by_recip, height_of, height_recip};
+    // Every N up to 1024, and large ones up to the most planes a sweep has.
+    let large = [1999, 4096, 4097, 30000, 32768, 65521, 65534, 65535];
+    for n in (1..=1024u32).chain(large) {
+        let recip = height_recip(n);
         for k in 0..n {
-            assert_eq!(height_by_scale(k, scale), height_of(k, n), "k {k}, N {n}");
+            assert_eq!(height_by_recip(k, recip), height_of(k, n), "k {k}, N {n}");
+        }
+        // Planes never reached (k ≥ N) saturate to 255.
+        for k in [n, n + 1, 0xffff, 0x1_0000, u32::MAX] {
+            assert_eq!(height_by_recip(k, recip), 255, "k {k}, N {n}");
         }
     }
 }

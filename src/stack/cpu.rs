@@ -24,8 +24,8 @@
 use rayon::prelude::*;
 
 use super::{
-    depth_and_confidence, fast_ln, height_by_scale, peak_offset_from_logs, refined_offset,
-    Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
+    depth_and_confidence, fast_ln, height_by_recip, height_recip, peak_offset_from_logs,
+    refined_offset, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams, UNKNOWN,
 };
 use crate::error::Result;
 use crate::focus::{measure_map, FocusMeasure, FocusParams};
@@ -441,17 +441,17 @@ impl<L: Lane, P: Pix> Band<L, P> {
         simd: Simd,
         g: Geometry,
         p: &SweepParams,
-        scale: f64,
+        recip: u64,
         o: &mut OutputsMut<'_, P>,
     ) {
         match simd {
-            Simd::Baseline => self.finalize(g, p, scale, o),
+            Simd::Baseline => self.finalize(g, p, recip, o),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `Simd::Avx2` is only detected on CPUs that report AVX2.
-            Simd::Avx2 => unsafe { self.finalize_avx2(g, p, scale, o) },
+            Simd::Avx2 => unsafe { self.finalize_avx2(g, p, recip, o) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `Simd::Avx512` is only detected on CPUs that report AVX-512 F and BW.
-            Simd::Avx512 => unsafe { self.finalize_avx512(g, p, scale, o) },
+            Simd::Avx512 => unsafe { self.finalize_avx512(g, p, recip, o) },
         }
     }
 
@@ -461,10 +461,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
         &self,
         g: Geometry,
         p: &SweepParams,
-        scale: f64,
+        recip: u64,
         o: &mut OutputsMut<'_, P>,
     ) {
-        self.finalize(g, p, scale, o)
+        self.finalize(g, p, recip, o)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -473,17 +473,17 @@ impl<L: Lane, P: Pix> Band<L, P> {
         &self,
         g: Geometry,
         p: &SweepParams,
-        scale: f64,
+        recip: u64,
         o: &mut OutputsMut<'_, P>,
     ) {
-        self.finalize(g, p, scale, o)
+        self.finalize(g, p, recip, o)
     }
 
     /// Finalises the band's pixels ([`super::finalize_pixel`]) into `o`, the band's
     /// rows of the outputs, one register block at a time: the float work
     /// (three logarithms and the divisions) runs in vector lanes.
     #[inline(always)]
-    fn finalize(&self, g: Geometry, p: &SweepParams, scale: f64, o: &mut OutputsMut<'_, P>) {
+    fn finalize(&self, g: Geometry, p: &SweepParams, recip: u64, o: &mut OutputsMut<'_, P>) {
         for y in 0..self.y1 - self.y0 {
             for x0 in (0..g.wp).step_by(BLOCK) {
                 let at = y * g.wp + x0;
@@ -500,7 +500,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     // Straight into the outputs.
                     finalize_block(
                         p,
-                        scale,
+                        recip,
                         &state,
                         FinalBlock {
                             index: block_mut(o.index, i0),
@@ -521,7 +521,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         depth: &mut depth,
                         confidence: &mut confidence,
                     };
-                    finalize_block(p, scale, &state, out);
+                    finalize_block(p, recip, &state, out);
                     o.index[i0..i0 + n].copy_from_slice(&index[..n]);
                     o.height[i0..i0 + n].copy_from_slice(&height[..n]);
                     o.peak[i0..i0 + n].copy_from_slice(&peak[..n]);
@@ -556,7 +556,7 @@ struct FinalBlock<'a> {
 /// [`super::finalize_pixel`] over one block: the same steps, in one loop
 /// over the lanes with no scratch to clear, so that it vectorises whole.
 #[inline(always)]
-fn finalize_block<L: Lane>(p: &SweepParams, scale: f64, st: &FinalState<'_, L>, o: FinalBlock<'_>) {
+fn finalize_block<L: Lane>(p: &SweepParams, recip: u64, st: &FinalState<'_, L>, o: FinalBlock<'_>) {
     let un = |v: L| if v == L::UNKNOWN { UNKNOWN } else { v.to_u32() };
     for i in 0..BLOCK {
         let (plane, iqm) = (st.plane[i].to_u32(), st.best[i].to_u32());
@@ -567,7 +567,7 @@ fn finalize_block<L: Lane>(p: &SweepParams, scale: f64, st: &FinalState<'_, L>, 
         let offset = refined_offset(p, plane, l, r, peak_offset_from_logs(l, iqm, r, logs));
         (o.depth[i], o.confidence[i]) = depth_and_confidence(p, plane, iqm, offset, sum);
         o.index[i] = plane as u16;
-        o.height[i] = height_by_scale(plane, scale);
+        o.height[i] = height_by_recip(plane, recip);
         o.peak[i] = iqm;
     }
 }
@@ -701,9 +701,9 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             }
         }
         let (g, simd) = (self.g, self.simd);
-        let scale = 256.0 / p.planes as f64;
+        let recip = height_recip(p.planes);
         self.bands.par_iter_mut().zip(parts).for_each(|(b, mut o)| {
-            b.finalize_dispatch(simd, g, p, scale, &mut o);
+            b.finalize_dispatch(simd, g, p, recip, &mut o);
             b.reset();
         });
     }

@@ -171,13 +171,25 @@ pub fn height_of(plane: u32, planes: u32) -> u8 {
     ((256 * plane) / planes) as u8
 }
 
-/// [`height_of`] without an integer division, for vector loops: `scale` is
-/// `256 / N` in f64. Exact for every k < N ≤ 65535: `256k/N` is either an
-/// integer m (the product is then within m·2⁻⁵² of it, below the 10⁻⁹
-/// nudge) or at least 1/N ≥ 1.5·10⁻⁵ below the next one.
+/// The reciprocal [`height_by_recip`] multiplies by for N planes: `⌈2⁴⁰/N⌉`.
+#[inline]
+pub fn height_recip(planes: u32) -> u64 {
+    (1u64 << 40).div_ceil(planes.max(1) as u64)
+}
+
+/// [`height_of`] without an integer division, for vector loops: `recip` is
+/// [`height_recip`]`(N)` = m, and `HEIGHT = ⌊k·m / 2³²⌋`, which is exact for
+/// every k < N ≤ 65535. With `256k = qN + ρ` (0 ≤ ρ < N) and `m = 2⁴⁰/N + e`
+/// (0 ≤ e < 1), `k·m / 2³² = q + ρ/N + k·e/2³²`, and the error `k·e/2³²` is
+/// below `1/N ≤ (N − ρ)/N` since `k·N < 2³²`. A plane k ≥ N (never reached)
+/// saturates to 255.
+///
+/// All integer: a float-to-u8 `as` cast saturates, and LLVM does not
+/// vectorise that, which made the whole finalisation scalar.
 #[inline(always)]
-pub fn height_by_scale(plane: u32, scale: f64) -> u8 {
-    (plane as f64 * scale + 1e-9) as u8
+pub fn height_by_recip(plane: u32, recip: u64) -> u8 {
+    // k ≤ 0xffff keeps the product below 2⁵⁶; 0xffff ≥ N still maps to 255.
+    ((plane.min(0xffff) as u64 * recip) >> 32).min(255) as u8
 }
 
 /// Natural logarithm of a positive, normal f32, by its exponent and the
