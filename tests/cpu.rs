@@ -268,6 +268,77 @@ fn consecutive_sweeps_reuse_state_cleanly() {
     assert_eq!(rb, run(cfg, &b, &[4, 3, 2, 1, 0]));
 }
 
+/// Noise frames for the batch tests: `n` planes of `w`×`h` Gray8.
+fn noise(w: u32, h: u32, n: usize) -> Vec<Frame> {
+    let mut st = 0x2545_f491_4f6c_dd1du64;
+    (0..n)
+        .map(|_| {
+            let v: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    st = st.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    (st >> 56) as u8
+                })
+                .collect();
+            gray(w, h, &v)
+        })
+        .collect()
+}
+
+#[test]
+fn dropping_with_a_batch_in_flight_is_fine() {
+    // 8 pushes fill a batch, which goes to the pool; 11 leave one in flight
+    // and three frames waiting.
+    let frames = noise(70, 40, 20);
+    let cfg = StackConfig::new(70, 40, PixelFormat::Gray8, 20);
+    for pushes in [8, 11, 16, 20] {
+        let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+        for (k, f) in frames.iter().enumerate().take(pushes) {
+            s.push(f, k).unwrap();
+        }
+        drop(s);
+    }
+    // A flush starts the batch too.
+    let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+    s.push(&frames[0], 0).unwrap();
+    s.flush();
+    drop(s);
+}
+
+#[test]
+fn stacking_inside_the_pool_matches_and_does_not_hang() {
+    // A caller that is itself a rayon job waits for its batches on a pool
+    // thread: with one thread, the batch can only run there.
+    let (n, w, h) = (27, 70, 40);
+    let frames = noise(w, h, n);
+    let cfg = StackConfig::new(w, h, PixelFormat::Gray8, n);
+    let order: Vec<usize> = (0..n).collect();
+    let want = run(cfg, &frames, &order);
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    assert_eq!(one.install(|| run(cfg, &frames, &order)), want);
+    // A batch handed to the pool from this thread, finished on a pool thread.
+    let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+    for (k, f) in frames.iter().enumerate() {
+        s.push(f, k).unwrap();
+    }
+    assert_eq!(one.install(|| s.finish().unwrap()), want);
+    // Several stackers at once on the pool, flushed now and then.
+    use rayon::prelude::*;
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let got: Vec<_> = two.install(|| {
+        (0..6u64)
+            .into_par_iter()
+            .map(|i| run_flushed(cfg, &frames, &order, 0x9249_2492 >> i))
+            .collect()
+    });
+    assert!(got.iter().all(|r| *r == want));
+}
+
 #[test]
 fn bad_inputs_are_typed_errors() {
     let cfg = StackConfig::new(4, 4, PixelFormat::Gray8, 2);

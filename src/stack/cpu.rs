@@ -3,8 +3,9 @@
 //!
 //! - Frames are copied into a small batch (edge-padded rows, luma for RGB) and
 //!   processed [`BATCH`] at a time, so each row of the sweep state is loaded
-//!   once per batch and updated in L1 for every frame of it. Memory is bounded
-//!   by the batch, never by N.
+//!   once per batch and updated in L1 for every frame of it. A full batch is
+//!   processed on the pool while the caller copies the next frames into a
+//!   second one; memory is bounded by the two batches, never by N.
 //! - A batch is processed in row bands in parallel (rayon). Within a band, D
 //!   (paper A Eq. 1, inner sums) is computed row by row in register blocks that
 //!   autovectorise, the (2a+1)² area sum is separable (a running vertical sum
@@ -21,6 +22,10 @@
 // shaders do; that form is what LLVM turns into vector code.
 #![allow(clippy::needless_range_loop)]
 
+use std::any::Any;
+use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+
 use rayon::prelude::*;
 
 use super::{
@@ -31,7 +36,8 @@ use crate::error::Result;
 use crate::focus::{measure_map, FocusMeasure, FocusParams};
 use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 
-/// Frames processed together; bounds the engine's frame memory.
+/// Frames processed together; the engine holds two batches of frames (one
+/// being filled, one being processed), which bounds its frame memory.
 pub const BATCH: usize = 8;
 
 /// An accumulator lane: u16 or u32.
@@ -572,15 +578,40 @@ fn finalize_block<L: Lane>(p: &SweepParams, recip: u64, st: &FinalState<'_, L>, 
     }
 }
 
-/// All bands and the batch of one lane/sample/pixel combination.
+/// All bands and the two batches of one lane/sample/pixel combination.
+///
+/// A full batch is processed asynchronously: [`Engine::flush`] moves the
+/// bands and the batch's slots into a job on the rayon pool and returns, and
+/// the caller copies the next frames into the other set of slots meanwhile.
+/// The copy (grey frames are copied on the calling thread) is then no longer
+/// serial with the processing, which would leave the pool idle during every
+/// copy. At most one job is in flight, and whatever needs the bands (the next
+/// batch, [`Engine::finish`], drop) waits for it first, so batches are still
+/// processed one after the other, in push order: the results do not change.
 struct Engine<L: Lane, S: Sample, P: Pix> {
     g: Geometry,
     measure: FocusMeasure,
     focus: FocusParams,
+    /// Empty while a job holds them.
     bands: Vec<Band<L, P>>,
+    /// The batch being filled.
     slots: Vec<Slot<S>>,
+    /// The other batch; empty while a job holds it.
+    spare: Vec<Slot<S>>,
     filled: usize,
     simd: Simd,
+    /// Whether a job holds the bands and the spare batch.
+    in_flight: bool,
+    /// A job hands the bands and its batch back on this channel.
+    done_tx: SyncSender<Done<L, S, P>>,
+    done_rx: Receiver<Done<L, S, P>>,
+}
+
+/// What a job hands back: the bands, its batch, and its panic if it had one.
+struct Done<L: Lane, S: Sample, P: Pix> {
+    bands: Vec<Band<L, P>>,
+    slots: Vec<Slot<S>>,
+    panic: Option<Box<dyn Any + Send>>,
 }
 
 /// Rows per band: enough bands to balance the threads, few enough halo rows.
@@ -609,29 +640,37 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         } else {
             0
         };
-        let slots = (0..BATCH)
-            .map(|_| Slot {
-                plane: 0,
-                nb: Neighbour::None,
-                samples: vec![S::default(); g.pw() * g.h],
-                rgb: vec![0; rgb],
-                map: Vec::new(),
-            })
-            .collect();
+        let batch = || {
+            (0..BATCH)
+                .map(|_| Slot {
+                    plane: 0,
+                    nb: Neighbour::None,
+                    samples: vec![S::default(); g.pw() * g.h],
+                    rgb: vec![0; rgb],
+                    map: Vec::new(),
+                })
+                .collect()
+        };
+        // One job in flight at a time: a send never blocks.
+        let (done_tx, done_rx) = sync_channel(1);
         Engine {
             g,
             measure: c.measure,
             focus: c.focus,
             bands,
-            slots,
+            slots: batch(),
+            spare: batch(),
             filled: 0,
             simd: simd_level(),
+            in_flight: false,
+            done_tx,
+            done_rx,
         }
     }
 
     /// Copies a frame into the next batch slot; `fill(samples_row, rgb_row, y)`
     /// writes image row y (`w` samples, and `w` packed pixels for RGB).
-    /// Processes the batch when it is full.
+    /// Hands the batch to the pool when it is full ([`Engine::flush`]).
     fn push_with<F>(&mut self, frame: &FrameView<'_>, plane: u32, nb: Neighbour, fill: F)
     where
         F: Fn(&mut [S], &mut [u32], usize) + Sync,
@@ -649,8 +688,9 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             row[g.r + g.w..].iter_mut().for_each(|v| *v = last);
         };
         if slot.rgb.is_empty() {
-            // A grey copy is memory-bound: on this thread, with no hand-over
-            // to the pool and back for every frame.
+            // A grey copy is memory-bound: on this thread (while the pool
+            // processes the previous batch), with no hand-over to the pool
+            // and back for every frame.
             for (y, row) in slot.samples.chunks_mut(g.pw()).enumerate() {
                 fill(&mut row[g.r..g.r + g.w], &mut [], y);
                 pad(row);
@@ -673,21 +713,78 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         }
     }
 
-    /// Processes the frames waiting in the batch.
+    /// Starts processing the frames waiting in the batch: waits for the job
+    /// in flight, then hands the bands and the batch to a new one on the pool
+    /// and goes on with the other batch.
     fn flush(&mut self) {
-        let (g, simd, slots) = (self.g, self.simd, &self.slots[..self.filled]);
-        if slots.is_empty() {
+        if self.filled == 0 {
             return;
         }
-        self.bands
-            .par_iter_mut()
-            .for_each(|b| b.process_dispatch(simd, g, slots));
+        self.wait();
+        let (g, simd, n) = (self.g, self.simd, self.filled);
+        let mut bands = std::mem::take(&mut self.bands);
+        let slots = std::mem::replace(&mut self.slots, std::mem::take(&mut self.spare));
+        let done = self.done_tx.clone();
+        rayon::spawn(move || {
+            // A panic goes back to the engine's thread, as it would from
+            // `par_iter_mut` there (rayon would abort the process).
+            let panic = catch_unwind(AssertUnwindSafe(|| {
+                bands
+                    .par_iter_mut()
+                    .for_each(|b| b.process_dispatch(simd, g, &slots[..n]))
+            }))
+            .err();
+            // Fails only once the engine is gone; the job then drops all.
+            let _ = done.send(Done {
+                bands,
+                slots,
+                panic,
+            });
+        });
+        self.in_flight = true;
         self.filled = 0;
+    }
+
+    /// Waits for the job in flight, if any, and takes the bands and its batch
+    /// back; a panic in the job resumes here.
+    fn wait(&mut self) {
+        if let Some(panic) = self.join() {
+            resume_unwind(panic);
+        }
+    }
+
+    /// [`Engine::wait`], returning the job's panic instead of resuming it.
+    fn join(&mut self) -> Option<Box<dyn Any + Send>> {
+        if !self.in_flight {
+            return None;
+        }
+        self.in_flight = false;
+        let done = if rayon::current_thread_index().is_some() {
+            // On a pool thread (the caller is itself in a rayon job), a
+            // blocking wait could hold the thread the job needs (a pool of
+            // one): run the pool's work meanwhile, the job's included.
+            loop {
+                if let Ok(done) = self.done_rx.try_recv() {
+                    break done;
+                }
+                if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                    std::thread::yield_now();
+                }
+            }
+        } else {
+            self.done_rx
+                .recv()
+                .expect("the engine holds a sender, and a job always sends")
+        };
+        self.bands = done.bands;
+        self.spare = done.slots;
+        done.panic
     }
 
     /// Flushes the batch, finalises every pixel into `out` and resets the state.
     fn finish(&mut self, p: &SweepParams, out: &mut Outputs<P>) {
         self.flush();
+        self.wait();
         let w = self.g.w;
         out.resize(w * self.g.h);
         // Split every output by band rows, then fill the bands in parallel.
@@ -706,6 +803,14 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             b.finalize_dispatch(simd, g, p, recip, &mut o);
             b.reset();
         });
+    }
+}
+
+impl<L: Lane, S: Sample, P: Pix> Drop for Engine<L, S, P> {
+    /// Waits for the job in flight, so that a dropped engine leaves no work
+    /// or memory behind; its panic, if any, is dropped with it.
+    fn drop(&mut self) {
+        let _ = self.join();
     }
 }
 
