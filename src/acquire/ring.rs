@@ -219,11 +219,29 @@ pub(crate) struct Ring {
     pub space: Condvar,
 }
 
+/// Writes every page of a frame's buffer once. A fresh allocation this large
+/// is mapped lazily, zero page by zero page: the first `push` into each ring
+/// frame would take its page faults (64 for a 512² Gray8 frame, ~100 µs), at
+/// the start of acquisition and whenever the ring fills deeper than before.
+fn prefault(frame: &mut Frame) {
+    // `black_box`: the buffer is known to be zero, and a fill with zeros
+    // could otherwise be left out.
+    match std::hint::black_box(frame.pixels_mut()) {
+        Pixels::Gray8(v) | Pixels::Rgb8(v) => v.fill(0),
+        Pixels::Gray16(v) => v.fill(0),
+    }
+}
+
 impl Ring {
-    /// `frames` preallocated frames of the given size and format.
+    /// `frames` preallocated frames of the given size and format, their
+    /// memory already mapped.
     pub fn new(frames: usize, width: u32, height: u32, format: PixelFormat) -> Result<Self> {
         let free = (0..frames)
-            .map(|_| Frame::zeros(width, height, format))
+            .map(|_| {
+                let mut frame = Frame::zeros(width, height, format)?;
+                prefault(&mut frame);
+                Ok(frame)
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Ring {
             state: Mutex::new(RingState {
