@@ -489,3 +489,66 @@ fn measures_that_overflow_are_refused() {
     assert!("laplace".parse::<FocusMeasure>().is_err());
     assert_eq!("MLAP".parse::<FocusMeasure>().unwrap(), FocusMeasure::Mlap);
 }
+
+/// The 8-bit grey engines on every compiled path (the variable caps the one
+/// picked at run time; another test running meanwhile merely gets another
+/// correct path): the hand-written AVX-512 kernels serve r = 1 (D) and every
+/// r (the selection) on u16 lanes (a ≤ 2) and u32 lanes (a ≥ 3), and the
+/// proptests above draw those cases only now and then.
+#[test]
+fn gray8_every_simd_level_equals_reference() {
+    let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        seed
+    };
+    for (w, h) in [(1, 1), (63, 17), (65, 3), (130, 40)] {
+        for r in [1, 2] {
+            for a in [0, 1, 2, 3, 7] {
+                let n = 10;
+                let cfg = StackConfig::new(w, h, PixelFormat::Gray8, n)
+                    .with_swing(15.0)
+                    .with_focus(FocusParams {
+                        dispersion_radius: r,
+                        area_radius: a,
+                    });
+                let frames: Vec<Frame> = (0..n)
+                    .map(|k| {
+                        // Half the frames with a few grey levels, for ties.
+                        let v = (0..w * h)
+                            .map(|_| {
+                                if k % 2 == 0 {
+                                    next() as u8
+                                } else {
+                                    (next() % 3 * 90) as u8
+                                }
+                            })
+                            .collect();
+                        Frame::gray8(w, h, v).unwrap()
+                    })
+                    .collect();
+                let views: Vec<FrameView> = frames.iter().map(|f| f.view()).collect();
+                let want = stack_reference(&cfg, &views).unwrap();
+                let up: Vec<usize> = (0..n).collect();
+                let down: Vec<usize> = (0..n).rev().collect();
+                for level in ["baseline", "avx2", "avx512"] {
+                    for order in [&up, &down] {
+                        std::env::set_var("ALLFOCUS_SIMD", level);
+                        let got = run(cfg, &frames, order);
+                        std::env::remove_var("ALLFOCUS_SIMD");
+                        let what =
+                            format!("{w}x{h}, r {r}, a {a}, {level}, first plane {}", order[0]);
+                        assert_eq!(got.index, want.index, "index, {what}");
+                        assert_eq!(got.aif, want.aif, "aif, {what}");
+                        assert_eq!(got.height_map, want.height_map, "height, {what}");
+                        assert_eq!(got.peak, want.peak, "peak, {what}");
+                        assert_eq!(got.depth_um, want.depth_um, "depth, {what}");
+                        assert_eq!(got.confidence, want.confidence, "confidence, {what}");
+                    }
+                }
+            }
+        }
+    }
+}

@@ -184,7 +184,8 @@ pub struct LiveOptions {
     pub idle_flush: bool,
     /// Run the camera thread at a real-time priority ([`raise_to_realtime`]),
     /// as an acquisition app runs its camera callback, so that the stacker's
-    /// threads never preempt a `push` half-way.
+    /// threads never preempt a `push` half-way. Only up to 5000 frames/s:
+    /// above, the pacer would spin most of each interval at that priority.
     pub realtime_camera: bool,
 }
 
@@ -314,7 +315,11 @@ pub fn run(
 
     std::thread::scope(|scope| {
         let camera_thread = scope.spawn(move || -> Result<(Stats, Vec<f64>, u64, f64, bool)> {
-            let realtime = opts.realtime_camera && raise_to_realtime();
+            // Above this rate the pacer spins most of each interval, and a
+            // real-time thread that spins takes a core from the stacker.
+            const MAX_REALTIME_FPS: f64 = 5000.0;
+            let realtime =
+                opts.realtime_camera && opts.fps <= MAX_REALTIME_FPS && raise_to_realtime();
             let mut pipeline = pipeline;
             let mut push_us = Vec::with_capacity(total as usize);
             let mut late = 0;

@@ -225,10 +225,11 @@ fn disp_block_r<S: Sample, L: Lane, const R: usize>(rows: &[&[S]], x0: usize) ->
     acc
 }
 
-/// The horizontal half of the separable area sum: `out[x] = Σ_{j ≤ 2a} v[x + j]`,
-/// one register block at a time. Wide windows (2a + 1 ≥ 9, the default a = 7)
-/// are summed from power-of-two partial sums in `scratch` (log₂ passes
-/// instead of 2a), narrow ones directly. `v` is `out.len() + 2a` long.
+/// The horizontal half of the separable area sum: `out[x] = Σ_{j ≤ 2a} v[x + j]`.
+/// Narrow windows are summed directly, one register block at a time; wide
+/// ones (2a + 1 ≥ 9, the default a = 7) from power-of-two partial sums in
+/// `scratch` (log₂ passes instead of 2a), added in whole-row passes. `v` is
+/// `out.len() + 2a` long.
 #[inline(always)]
 fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L]) {
     let window = 2 * a + 1;
@@ -362,7 +363,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx2")]
     unsafe fn process_avx512<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
-        self.process_rows(g, slots, true)
+        // SAFETY: this function runs only on CPUs with AVX-512 F and BW.
+        unsafe { self.process_rows(g, slots, true) }
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -389,17 +391,22 @@ impl<L: Lane, P: Pix> Band<L, P> {
     /// Runs the band's rows of every frame in `slots` through the selection.
     #[inline(always)]
     fn process<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
-        self.process_rows(g, slots, false)
+        // SAFETY: no AVX-512 asked for.
+        unsafe { self.process_rows(g, slots, false) }
     }
 
-    /// [`Band::process`], with the hand-written AVX-512 selection where
-    /// `avx512` is set (only from [`Band::process_avx512`]) and it applies.
+    /// [`Band::process`], with the hand-written AVX-512 kernels where
+    /// `avx512` is set and they apply ([`Band::avx512_applies`]).
+    ///
+    /// # Safety
+    /// `avx512` only on a CPU that reports AVX-512 F and BW.
     #[inline(always)]
-    fn process_rows<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>], avx512: bool) {
+    unsafe fn process_rows<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>], avx512: bool) {
         let (a, wp, n_ring) = (g.a, g.wp, 2 * g.a as isize + 1);
         let y0 = self.y0 as isize;
         let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
-        // The hand-written kernels: u16 lanes, grey bytes, IQM, AVX-512.
+        // The hand-written kernels: grey bytes, IQM, AVX-512 (D for r = 1,
+        // the selection for every r; u16 or u32 lanes).
         let fast = avx512 && Self::avx512_applies(slots);
         for y in self.y0..self.y1 {
             for (s, slot) in slots.iter().enumerate() {
@@ -433,8 +440,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
                                 cast_slice(rows[2]),
                             ];
                             let ring = &mut ring[at..at + wp];
-                            // SAFETY: `fast` is only set in `process_avx512`, which
-                            // runs only on CPUs that report AVX-512 F and BW.
+                            // SAFETY: `fast` implies `avx512`, which the caller sets
+                            // only on CPUs that report AVX-512 F and BW.
                             unsafe { avx512::disp_row_r1(rows, ring, vs, leaving) };
                             continue;
                         }
@@ -473,7 +480,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
             let o = (y - self.y0) * wp;
             #[cfg(target_arch = "x86_64")]
             if fast {
-                self.select_row_avx512(g, o, y, slots);
+                // SAFETY: as for `disp_row_r1` above.
+                unsafe { self.select_row_avx512(g, o, y, slots) };
                 continue;
             }
             for (s, slot) in slots.iter().enumerate() {
@@ -507,10 +515,19 @@ impl<L: Lane, P: Pix> Band<L, P> {
     /// Runs state row `o` (image row `y`) through the AVX-512 selection: u16
     /// lanes from the batch's vertical sums (the area's horizontal sums taken
     /// on the way), u32 lanes from its IQM rows. Only where
-    /// [`Band::avx512_applies`], and only on CPUs with AVX-512 F and BW.
+    /// [`Band::avx512_applies`].
+    ///
+    /// # Safety
+    /// Only on CPUs that report AVX-512 F and BW.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn select_row_avx512<S: Sample>(&mut self, g: Geometry, o: usize, y: usize, slots: &[Slot<S>]) {
+    unsafe fn select_row_avx512<S: Sample>(
+        &mut self,
+        g: Geometry,
+        o: usize,
+        y: usize,
+        slots: &[Slot<S>],
+    ) {
         use bytemuck::{cast_slice, cast_slice_mut as cast};
         let (wp, row) = (g.wp, o..o + g.wp);
         // The band's lanes `L` seen as the kernel's (u16 or u32: the same type).
@@ -541,8 +558,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     sum_lo: cast(&mut self.sum_lo[row.clone()]),
                     sum_hi: cast(&mut self.sum_hi[row.clone()]),
                 };
-                // SAFETY: the caller's `fast` is only set in `process_avx512`,
-                // which runs only on CPUs that report AVX-512 F and BW.
+                // SAFETY: this function's own contract.
                 unsafe { $select(st, &batch) }
             }};
         }

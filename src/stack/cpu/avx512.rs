@@ -1,7 +1,7 @@
-//! The two hot loops of the 8-bit grey IQM engines (Gray8, r = 1: the
-//! benchmark's 5×5 window on u16 lanes and the default 15×15 one on u32
-//! lanes), hand-written for AVX-512BW: D of paper A Eq. (1) for r = 1, and the
-//! running max-focus selection.
+//! The two hot loops of the 8-bit grey IQM engines (Gray8: the benchmark's
+//! 5×5 window on u16 lanes, the default 15×15 one on u32 lanes), hand-written
+//! for AVX-512BW: D of paper A Eq. (1) for r = 1, and the running max-focus
+//! selection (any r).
 //!
 //! Why by hand, when the rest of the engine is left to the autovectoriser:
 //! - D: LLVM takes `u8::abs_diff` byte-wide in half registers and widens each
@@ -57,6 +57,7 @@ pub(super) struct BatchRow<'a, L> {
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw")]
 fn load<L: Pod>(s: &[L], at: usize) -> __m512i {
+    const { assert!(64 % size_of::<L>() == 0, "whole lanes per register") };
     let s = &s[at..at + 64 / size_of::<L>()];
     // SAFETY: `s` holds 64 bytes; the load is unaligned.
     unsafe { _mm512_loadu_si512(s.as_ptr().cast()) }
@@ -66,6 +67,7 @@ fn load<L: Pod>(s: &[L], at: usize) -> __m512i {
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw")]
 fn store<L: Pod>(s: &mut [L], at: usize, v: __m512i) {
+    const { assert!(64 % size_of::<L>() == 0, "whole lanes per register") };
     let s = &mut s[at..at + 64 / size_of::<L>()];
     // SAFETY: as in `load`.
     unsafe { _mm512_storeu_si512(s.as_mut_ptr().cast(), v) }
@@ -84,6 +86,12 @@ fn store<L: Pod>(s: &mut [L], at: usize, v: __m512i) {
 /// `vpermt2q` each.
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(super) fn disp_row_r1<L: Pod>(rows: [&[u8]; 3], ring: &mut [L], vs: &mut [L], leaving: bool) {
+    const {
+        assert!(
+            size_of::<L>() == 2 || size_of::<L>() == 4,
+            "u16 or u32 lanes"
+        )
+    };
     const NEIGHBOURS: [(usize, usize); 8] = [
         (0, 0),
         (0, 1),
@@ -277,7 +285,7 @@ pub(super) fn select_row16(st: StateRow<'_, u16>, batch: &BatchRow<'_, u16>) {
 }
 
 /// The selection of one state row with u32 lanes, from the IQM itself
-/// (`batch.window` 1: wide windows are summed ahead in power-of-two steps).
+/// (`batch.window` 1: the area is summed ahead by [`super::area_sum_row`]).
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(super) fn select_row32(st: StateRow<'_, u32>, batch: &BatchRow<'_, u32>) {
     debug_assert_eq!(batch.window, 1);
