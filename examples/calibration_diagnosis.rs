@@ -84,26 +84,22 @@ impl TipSensor for Rec {
                 }
                 eprintln!("{l}");
             }
+            let locate = |p: &allfocus::locate::template::TemplateParams| {
+                allfocus::locate::template::locate_with_template(
+                    t,
+                    &s.aif,
+                    &s.frames,
+                    &s.geometry(),
+                    p,
+                )
+                .unwrap()
+            };
             let mut p0 = self.inner.template.clone();
             p0.edge_spread_half_px = 0;
-            let r0 = allfocus::locate::template::locate_with_template(
-                t,
-                &s.aif,
-                &s.frames,
-                &s.geometry(),
-                &p0,
-            )
-            .unwrap();
+            let r0 = locate(&p0);
             let mut p1 = p0.clone();
             p1.refine_tip_px = 0.0;
-            let r1 = allfocus::locate::template::locate_with_template(
-                t,
-                &s.aif,
-                &s.frames,
-                &s.geometry(),
-                &p1,
-            )
-            .unwrap();
+            let r1 = locate(&p1);
             eprintln!(
                 "ncc {:?} refined {:?} tmpl offset {:?}",
                 r1.tip_px, r0.tip_px, t.tip_offset_px

@@ -293,15 +293,12 @@ impl Ring {
         queued
     }
 
-    /// Whether no item waits for the worker.
-    pub fn is_empty(&self) -> bool {
-        self.lock().queue.is_empty()
-    }
-
     /// The worker's next item, waiting for one; `None` once closing and
-    /// drained.
-    pub fn next(&self) -> Option<Item> {
+    /// drained. `idle` runs once, without the lock, if the queue is found
+    /// empty (before waiting, or before `None`).
+    pub fn next(&self, idle: impl FnOnce()) -> Option<Item> {
         let mut st = self.lock();
+        let mut idle = Some(idle);
         loop {
             if let Some(item) = st.queue.pop_front() {
                 match &item {
@@ -316,6 +313,12 @@ impl Ring {
                     }
                 }
                 return Some(item);
+            }
+            if let Some(idle) = idle.take() {
+                drop(st);
+                idle();
+                st = self.lock();
+                continue;
             }
             if st.closing {
                 return None;

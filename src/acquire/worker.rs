@@ -123,18 +123,22 @@ impl Worker {
         }
     }
 
+    /// The ring's next item. While there is none, the stacker works off its
+    /// batch (`idle_flush`), rather than at the sweep's end, where it would
+    /// add to the latency.
+    fn next_item(&mut self) -> Option<Item> {
+        let (idle_flush, stacker) = (self.idle_flush, &mut self.stacker);
+        self.shared.ring.next(|| {
+            if idle_flush {
+                stacker.flush()
+            }
+        })
+    }
+
     /// Runs until the pipeline closes and the ring is drained.
     pub fn run(mut self) {
         let _guard = AliveGuard(self.shared.clone());
-        loop {
-            // Idle: work off the stacker's batch now rather than at the
-            // sweep's end, where it would add to the latency.
-            if self.idle_flush && self.shared.ring.is_empty() {
-                self.stacker.flush();
-            }
-            let Some(item) = self.shared.ring.next() else {
-                break;
-            };
+        while let Some(item) = self.next_item() {
             match item {
                 Item::Frame(slot) => self.on_frame(slot),
                 Item::End {

@@ -44,12 +44,21 @@ use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 pub const BATCH: usize = 8;
 
 /// An accumulator lane: u16 or u32.
-trait Lane: bytemuck::Pod + Default + Send + Sync + PartialEq + PartialOrd {
+trait Lane: Widen + bytemuck::Pod + Default + Send + Sync + PartialEq + PartialOrd {
     /// All ones: "not seen" for the neighbour values, and the true mask.
     const UNKNOWN: Self;
     const BITS: u32;
+    /// Whether these lanes' AVX-512 selection takes the area's horizontal sum
+    /// itself, from the vertical sums (narrow windows), rather than the IQM
+    /// rows [`area_sum_row`] made.
+    const KERNEL_SUMS_AREA: bool;
+    /// The AVX-512 selection of one state row in these lanes.
+    ///
+    /// # Safety
+    /// Only on CPUs that report AVX-512 F and BW.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn select_row_avx512(st: avx512::StateRow<'_, Self>, batch: &avx512::BatchRow<'_, Self>);
     fn from_u32(v: u32) -> Self;
-    fn to_u32(self) -> u32;
     fn wadd(self, o: Self) -> Self;
     fn wsub(self, o: Self) -> Self;
     fn and(self, o: Self) -> Self;
@@ -58,17 +67,23 @@ trait Lane: bytemuck::Pod + Default + Send + Sync + PartialEq + PartialOrd {
 }
 
 macro_rules! lane {
-    ($t:ty) => {
+    ($t:ty, $kernel:path, $sums_area:expr) => {
         impl Lane for $t {
             const UNKNOWN: Self = <$t>::MAX;
             const BITS: u32 = <$t>::BITS;
+            const KERNEL_SUMS_AREA: bool = $sums_area;
+            #[cfg(target_arch = "x86_64")]
+            #[inline(always)]
+            unsafe fn select_row_avx512(
+                st: avx512::StateRow<'_, Self>,
+                batch: &avx512::BatchRow<'_, Self>,
+            ) {
+                // SAFETY: the caller's contract.
+                unsafe { $kernel(st, batch) }
+            }
             #[inline(always)]
             fn from_u32(v: u32) -> Self {
                 v as $t
-            }
-            #[inline(always)]
-            fn to_u32(self) -> u32 {
-                self as u32
             }
             #[inline(always)]
             fn wadd(self, o: Self) -> Self {
@@ -93,8 +108,8 @@ macro_rules! lane {
         }
     };
 }
-lane!(u16);
-lane!(u32);
+lane!(u16, avx512::select_row16, true);
+lane!(u32, avx512::select_row32, false);
 
 /// A value that widens to u32: a focus sample or a packed RGB pixel.
 trait Widen: Copy {
@@ -465,8 +480,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
                     vsum[a + g.w..a + g.w + a]
                         .iter_mut()
                         .for_each(|v| *v = last);
-                    // The fast selection of u16 lanes sums the area's rows itself.
-                    if !fast || L::BITS != 16 {
+                    // Where the fast selection sums the area's rows itself.
+                    if !(fast && L::KERNEL_SUMS_AREA) {
                         area_sum_row(vsum, a, &mut self.area_scratch, iqm_row);
                     }
                 } else {
@@ -512,10 +527,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
         one_byte && iqm_grey
     }
 
-    /// Runs state row `o` (image row `y`) through the AVX-512 selection: u16
-    /// lanes from the batch's vertical sums (the area's horizontal sums taken
-    /// on the way), u32 lanes from its IQM rows. Only where
-    /// [`Band::avx512_applies`].
+    /// Runs state row `o` (image row `y`) through the AVX-512 selection: from
+    /// the batch's vertical sums where the kernel takes the area's horizontal
+    /// sums on the way ([`Lane::KERNEL_SUMS_AREA`]), else from its IQM rows.
+    /// Only where [`Band::avx512_applies`].
     ///
     /// # Safety
     /// Only on CPUs that report AVX-512 F and BW.
@@ -528,50 +543,39 @@ impl<L: Lane, P: Pix> Band<L, P> {
         y: usize,
         slots: &[Slot<S>],
     ) {
-        use bytemuck::{cast_slice, cast_slice_mut as cast};
-        let (wp, row) = (g.wp, o..o + g.wp);
-        // The band's lanes `L` seen as the kernel's (u16 or u32: the same type).
-        macro_rules! kernel {
-            ($lane:ty, $select:path, $rows:expr, $window:expr) => {{
-                let mut batch = avx512::BatchRow::<$lane> {
-                    n: slots.len(),
-                    window: $window,
-                    rows: [&[]; BATCH],
-                    src: [&[]; BATCH],
-                    plane: [0; BATCH],
-                    nb: [Neighbour::None; BATCH],
-                };
-                for (s, slot) in slots.iter().enumerate() {
-                    let at = y * g.pw() + g.r;
-                    batch.rows[s] = cast_slice($rows(s));
-                    batch.src[s] = cast_slice(&slot.samples[at..at + wp]);
-                    batch.plane[s] = slot.plane;
-                    batch.nb[s] = slot.nb;
-                }
-                let st = avx512::StateRow::<$lane> {
-                    best: cast(&mut self.best[row.clone()]),
-                    plane: cast(&mut self.plane[row.clone()]),
-                    aif: cast(&mut self.aif[row.clone()]),
-                    left: cast(&mut self.left[row.clone()]),
-                    right: cast(&mut self.right[row.clone()]),
-                    prev: cast(&mut self.prev[row.clone()]),
-                    sum_lo: cast(&mut self.sum_lo[row.clone()]),
-                    sum_hi: cast(&mut self.sum_hi[row.clone()]),
-                };
-                // SAFETY: this function's own contract.
-                unsafe { $select(st, &batch) }
-            }};
+        use bytemuck::cast_slice;
+        let (wp, row, at) = (g.wp, o..o + g.wp, y * g.pw() + g.r);
+        let mut batch = avx512::BatchRow {
+            n: slots.len(),
+            window: if L::KERNEL_SUMS_AREA { 2 * g.a + 1 } else { 1 },
+            rows: [&[]; BATCH],
+            src: [&[]; BATCH],
+            plane: [0; BATCH],
+            nb: [Neighbour::None; BATCH],
+        };
+        for (s, slot) in slots.iter().enumerate() {
+            batch.rows[s] = if L::KERNEL_SUMS_AREA {
+                &self.vsum[s]
+            } else {
+                &self.iqm[s * wp..(s + 1) * wp]
+            };
+            batch.src[s] = cast_slice(&slot.samples[at..at + wp]);
+            batch.plane[s] = slot.plane;
+            batch.nb[s] = slot.nb;
         }
-        if L::BITS == 16 {
-            kernel!(u16, avx512::select_row16, |s| &self.vsum[s], 2 * g.a + 1)
-        } else {
-            kernel!(
-                u32,
-                avx512::select_row32,
-                |s| &self.iqm[s * wp..(s + 1) * wp],
-                1
-            )
-        }
+        let st = avx512::StateRow {
+            best: &mut self.best[row.clone()],
+            plane: &mut self.plane[row.clone()],
+            // One-byte pixels: `avx512_applies`.
+            aif: bytemuck::cast_slice_mut(&mut self.aif[row.clone()]),
+            left: &mut self.left[row.clone()],
+            right: &mut self.right[row.clone()],
+            prev: &mut self.prev[row.clone()],
+            sum_lo: &mut self.sum_lo[row.clone()],
+            sum_hi: &mut self.sum_hi[row],
+        };
+        // SAFETY: this function's own contract.
+        unsafe { L::select_row_avx512(st, &batch) }
     }
 
     /// [`Band::finalize`] compiled for the vector extension the CPU has.

@@ -501,10 +501,10 @@ impl Stacker {
     /// Processes now the frames the engine holds for batching (the CPU
     /// backend works on up to [`cpu::BATCH`] frames at a time, and hands
     /// them to its thread pool, waiting only for a batch already there), so
-    /// that [`Stacker::finish`]
-    /// has only the finalisation left. A real-time loop calls it when it has
-    /// nothing else to do: it lowers the latency after a sweep's last frame
-    /// at the price of smaller batches. The results do not change.
+    /// that [`Stacker::finish`] has only the finalisation left. A real-time
+    /// loop calls it when it has nothing else to do: it lowers the latency
+    /// after a sweep's last frame at the price of smaller batches. The
+    /// results do not change.
     pub fn flush(&mut self) {
         self.engine.flush();
     }
