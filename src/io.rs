@@ -13,7 +13,9 @@
 //!
 //! Files are recognised by their content (signature), not their extension.
 //! TIFF goes through the `tiff` crate (every page, 8/16-bit grey, 8-bit RGB),
-//! PNG and JPEG through `image`.
+//! PNG and JPEG through `image`; 8/16-bit grey and RGB PNGs first through a
+//! faster decoder of their own (`png_fast`), which leaves every other or
+//! malformed file to `image`.
 //!
 //! **Conversions** into [`Frame`]: grey 8/16 → `Gray8`/`Gray16`, RGB 8 →
 //! `Rgb8`; alpha is dropped (RGBA → RGB, grey+alpha → grey). 16-bit RGB becomes
@@ -38,15 +40,17 @@ use std::fs::{self, File};
 use std::io::{BufReader, BufWriter, Cursor, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
+use crossbeam_channel::{Receiver, Sender};
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
-use rayon::prelude::*;
 use tiff::decoder::{Decoder as TiffDecoder, DecodingResult};
 use tiff::encoder::{colortype, TiffEncoder};
 use tiff::{ColorType as TiffColor, TiffError};
 
 use crate::error::{Error, Result};
 use crate::frame::{Frame, FrameView, PixelSlice};
+
+mod png_fast;
 
 /// File extensions (lower case) a directory listing takes as images.
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "tif", "tiff"];
@@ -133,6 +137,9 @@ fn decode_bytes(path: &Path, bytes: Vec<u8>, single_page: bool) -> Result<Frame>
                 message: "a multi-page TIFF must be the only input of a stack".into(),
             });
         }
+        return Ok(frame);
+    }
+    if let Some(frame) = png_fast::decode(&bytes) {
         return Ok(frame);
     }
     let reader = image::ImageReader::new(Cursor::new(bytes))
@@ -290,24 +297,31 @@ pub fn tiff_page_count(path: impl AsRef<Path>) -> Result<usize> {
 }
 
 enum Kind {
-    /// One frame per input file, decoded a window at a time in parallel.
+    /// One frame per input file, decoded ahead on the rayon pool.
     Files,
     /// The pages of the one input TIFF, read in order by one decoder (stacks
     /// are mostly uncompressed, so this is bound by the disk, not the CPU).
     Pages(Option<Box<TiffDecoder<BufReader<File>>>>),
 }
 
-/// The frames of a focal stack, listed up front and decoded lazily, a window
-/// of upcoming frames at a time (default: twice the rayon threads), so memory
-/// stays bounded whatever the number of planes. An iterator of
-/// `Result<Frame>` in input order; it ends after the first error.
+/// The frames of a focal stack, listed up front and decoded ahead of the
+/// caller: files on the rayon pool, at most a window of frames in flight
+/// (default: twice the rayon threads), so memory stays bounded whatever the
+/// number of planes, and decoding overlaps whatever the caller does with the
+/// frames. An iterator of `Result<Frame>` in input order; it ends after the
+/// first error.
 pub struct FrameSource {
     kind: Kind,
     inputs: Vec<PathBuf>,
     len: usize,
+    /// The next frame to hand out, and the next to start decoding.
     next: usize,
+    issued: usize,
     window: usize,
-    ready: VecDeque<Result<Frame>>,
+    /// Frames `next..issued`: decoded (`Some`) or still in flight.
+    ready: VecDeque<Option<Result<Frame>>>,
+    decoded_tx: Sender<(usize, Result<Frame>)>,
+    decoded_rx: Receiver<(usize, Result<Frame>)>,
     failed: bool,
 }
 
@@ -341,13 +355,17 @@ impl FrameSource {
     }
 
     fn with_kind(kind: Kind, inputs: Vec<PathBuf>, len: usize) -> Self {
+        let (decoded_tx, decoded_rx) = crossbeam_channel::unbounded();
         FrameSource {
             kind,
             inputs,
             len,
             next: 0,
-            window: 2 * rayon::current_num_threads(),
+            issued: 0,
+            window: (4 * rayon::current_num_threads()).max(8),
             ready: VecDeque::new(),
+            decoded_tx,
+            decoded_rx,
             failed: false,
         }
     }
@@ -389,37 +407,64 @@ impl FrameSource {
         }
     }
 
-    fn fill(&mut self) {
-        let start = self.next;
-        match &mut self.kind {
-            Kind::Files => {
-                let end = (start + self.window).min(self.len);
-                let batch: Vec<Result<Frame>> = self.inputs[start..end]
-                    .par_iter()
-                    .map(|p| {
-                        let bytes = fs::read(p).map_err(|e| Error::io(p, e))?;
-                        decode_bytes(p, bytes, true)
+    /// Starts decoding files until `window` frames are in flight or ready.
+    fn issue(&mut self) {
+        while self.issued < self.len && self.issued < self.next + self.window {
+            let (i, path) = (self.issued, self.inputs[self.issued].clone());
+            let tx = self.decoded_tx.clone();
+            rayon::spawn(move || {
+                let frame = std::panic::catch_unwind(|| {
+                    let bytes = fs::read(&path).map_err(|e| Error::io(&path, e))?;
+                    decode_bytes(&path, bytes, true)
+                })
+                .unwrap_or_else(|_| {
+                    Err(Error::Decode {
+                        path: path.clone(),
+                        message: "the decoder failed (panicked) on this file".into(),
                     })
-                    .collect();
-                self.next = end;
-                self.ready.extend(batch);
-            }
-            Kind::Pages(decoder) => {
-                let path = &self.inputs[0];
-                let page = (|| {
-                    let dec = match decoder {
-                        Some(dec) => {
-                            dec.next_image().map_err(|e| tiff_error(path, e))?;
-                            dec
-                        }
-                        None => decoder.insert(Box::new(open_tiff(path)?)),
-                    };
-                    tiff_page(path, dec)
-                })();
-                self.next += 1;
-                self.ready.push_back(page);
-            }
+                });
+                // The source may have been dropped: nobody wants the frame.
+                let _ = tx.send((i, frame));
+            });
+            self.ready.push_back(None);
+            self.issued += 1;
         }
+    }
+
+    /// Frame `next`, once its decode has finished. On a rayon thread it runs
+    /// other jobs (the decodes among them) while it waits, rather than block.
+    fn take_decoded(&mut self) -> Result<Frame> {
+        while self.ready[0].is_none() {
+            let (i, frame) = if rayon::current_thread_index().is_some() {
+                match self.decoded_rx.try_recv() {
+                    Ok(done) => done,
+                    Err(_) => {
+                        rayon::yield_now();
+                        continue;
+                    }
+                }
+            } else {
+                // The sender lives in `self`: the channel cannot disconnect.
+                self.decoded_rx.recv().expect("FrameSource holds a sender")
+            };
+            self.ready[i - self.next] = Some(frame);
+        }
+        self.ready.pop_front().flatten().expect("checked above")
+    }
+
+    fn next_page(&mut self) -> Result<Frame> {
+        let Kind::Pages(decoder) = &mut self.kind else {
+            unreachable!("only a multi-page TIFF has pages")
+        };
+        let path = &self.inputs[0];
+        let dec = match decoder {
+            Some(dec) => {
+                dec.next_image().map_err(|e| tiff_error(path, e))?;
+                dec
+            }
+            None => decoder.insert(Box::new(open_tiff(path)?)),
+        };
+        tiff_page(path, dec)
     }
 }
 
@@ -427,13 +472,22 @@ impl Iterator for FrameSource {
     type Item = Result<Frame>;
 
     fn next(&mut self) -> Option<Result<Frame>> {
-        if self.failed {
+        if self.failed || self.next >= self.len {
             return None;
         }
-        if self.ready.is_empty() && self.next < self.len {
-            self.fill();
-        }
-        let item = self.ready.pop_front()?;
+        let item = match self.kind {
+            Kind::Files => {
+                self.issue();
+                let frame = self.take_decoded();
+                self.next += 1;
+                self.issue();
+                frame
+            }
+            Kind::Pages(_) => {
+                self.next += 1;
+                self.next_page()
+            }
+        };
         if item.is_err() {
             self.failed = true;
             self.ready.clear();
@@ -445,8 +499,7 @@ impl Iterator for FrameSource {
         if self.failed {
             return (0, Some(0));
         }
-        let left = self.ready.len() + (self.len - self.next);
-        (0, Some(left))
+        (0, Some(self.len - self.next))
     }
 }
 
@@ -985,7 +1038,9 @@ mod tests {
         let mut source = FrameSource::open(&paths).unwrap().with_window(3);
         for k in 0..5 {
             assert_eq!(source.next().unwrap().unwrap(), pattern8(5, 5, k));
-            assert!(source.ready.len() < 3);
+            // Decoded or in flight: never more than the window.
+            assert!(source.ready.len() <= 3);
+            assert_eq!(source.issued - source.next, source.ready.len());
         }
         let err = source.next().unwrap().err().unwrap();
         assert!(matches!(err, Error::Decode { .. }), "{err}");

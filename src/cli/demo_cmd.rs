@@ -49,8 +49,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
     sim::write_stack(&stack, &sim_dir)?;
     let render_s = t.elapsed().as_secs_f64();
 
-    let (frames, truth) = simulated_stack(std::slice::from_ref(&sim_dir))?
+    let (frames, _) = simulated_stack(std::slice::from_ref(&sim_dir))?
         .context("the simulated stack has no truth.json")?;
+    // The evaluation needs the truth images too.
+    let truth = sim::Truth::load(&sim_dir)?;
     let opts = StackOptions {
         backend: args.backend.into(),
         focus: FocusParams::default(),

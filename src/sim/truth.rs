@@ -176,17 +176,24 @@ impl Truth {
         Ok(t)
     }
 
-    /// Reads `truth.json` and the truth images from a directory written by
-    /// [`super::write_stack`].
-    pub fn load(dir: impl AsRef<Path>) -> Result<Truth> {
-        let dir = dir.as_ref();
-        let json_path = dir.join(TRUTH_JSON);
+    /// Reads only `truth.json` from a directory written by
+    /// [`super::write_stack`]; the images are left as placeholders.
+    pub fn load_json(dir: impl AsRef<Path>) -> Result<Truth> {
+        let json_path = dir.as_ref().join(TRUTH_JSON);
         let text = std::fs::read_to_string(&json_path).map_err(|e| Error::io(&json_path, e))?;
-        let mut t: Truth = serde_json::from_str(&text).map_err(|e| Error::Decode {
+        let t: Truth = serde_json::from_str(&text).map_err(|e| Error::Decode {
             path: json_path.clone(),
             message: e.to_string(),
         })?;
         t.validate(&json_path)?;
+        Ok(t)
+    }
+
+    /// Reads `truth.json` and the truth images from a directory written by
+    /// [`super::write_stack`].
+    pub fn load(dir: impl AsRef<Path>) -> Result<Truth> {
+        let dir = dir.as_ref();
+        let mut t = Truth::load_json(dir)?;
         let n = t.width as usize * t.height as usize;
         let aif_path = dir.join(TRUTH_AIF);
         let img = read_image(&aif_path)?;

@@ -302,6 +302,19 @@ fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L
     }
 }
 
+/// `n` default values, written now. A zeroed `vec!` maps the kernel's zero
+/// page, so the first write to each page after a read (the running maximum,
+/// the sums) is a copy-on-write fault that flushes the TLB of every core:
+/// that was a quarter of the time of a whole `allfocus stack` run. Written
+/// first, each page takes one plain fault instead.
+fn written<T: Default + Copy>(n: usize) -> Vec<T> {
+    let mut v = vec![T::default(); n];
+    // `black_box`: the buffer is known to be zero, and the fill could
+    // otherwise be left out.
+    std::hint::black_box(&mut v[..]).fill(T::default());
+    v
+}
+
 /// A row band's share of the sweep state, and its scratch rows.
 struct Band<L: Lane, P: Pix> {
     /// Image rows [y0, y1) owned by the band; state rows are `wp` wide.
@@ -334,23 +347,19 @@ impl<L: Lane, P: Pix> Band<L, P> {
         Band {
             y0,
             y1,
-            best: vec![L::default(); n],
+            best: written(n),
             plane: vec![L::UNKNOWN; n],
-            aif: vec![P::default(); n],
+            aif: written(n),
             left: vec![L::UNKNOWN; n],
             right: vec![L::UNKNOWN; n],
-            prev: vec![L::default(); n],
-            sum_lo: vec![L::default(); n],
-            sum_hi: vec![L::default(); n],
-            ring: (0..BATCH)
-                .map(|_| vec![L::default(); (2 * g.a + 1) * g.wp])
-                .collect(),
-            vsum: (0..BATCH)
-                .map(|_| vec![L::default(); g.wp + 2 * g.a])
-                .collect(),
-            iqm: vec![L::default(); BATCH * g.wp],
+            prev: written(n),
+            sum_lo: written(n),
+            sum_hi: written(n),
+            ring: (0..BATCH).map(|_| written((2 * g.a + 1) * g.wp)).collect(),
+            vsum: (0..BATCH).map(|_| written(g.wp + 2 * g.a)).collect(),
+            iqm: written(BATCH * g.wp),
             area_scratch: (0..(2 * g.a + 1).ilog2())
-                .map(|_| vec![L::default(); g.wp + 2 * g.a])
+                .map(|_| written(g.wp + 2 * g.a))
                 .collect(),
         }
     }
