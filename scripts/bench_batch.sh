@@ -76,20 +76,25 @@ cat stacks/*/*.png >/dev/null # warm the page cache
 # Each round runs every measurement once, so that the load of other work on
 # the machine weighs on all of them alike; medians over RUNS rounds.
 
-# Per-stack work: `allfocus stack` on one thread (RAYON_NUM_THREADS=1) per
-# stack, its decode+compute+encode summed over the stacks.
+# Per-stack work: the CPU time (user + system) of `allfocus stack` on one
+# rayon thread (RAYON_NUM_THREADS=1), one process per stack, summed over the
+# stacks: the whole process (start, decode, setup, compute, encode, exit).
+# (The summary's decode_s is the time the stacker waited for frames: the
+# frames are decoded ahead on the pool, overlapping the rest, so it is no
+# measure of the decoding work.)
 stack_work() {
     rm -rf base
-    for d in stacks/s*; do
-        RAYON_NUM_THREADS=1 "$bin" stack "$d" --out "base/${d#stacks/}" --backend cpu >/dev/null
-    done
-    python3 - base <<'PY'
-import glob, json, sys
-t = 0.0
-for f in glob.glob(sys.argv[1] + "/*/summary.json"):
-    s = json.load(open(f))["timings"]
-    t += s["decode_s"] + s["compute_s"] + s["encode_s"]
-print(f"{t:.3f}")
+    python3 - "$bin" <<'PY'
+import glob, os, resource, subprocess, sys
+env = dict(os.environ, RAYON_NUM_THREADS="1")
+before = resource.getrusage(resource.RUSAGE_CHILDREN)
+for d in sorted(glob.glob("stacks/s*")):
+    out = "base/" + os.path.basename(d)
+    subprocess.run([sys.argv[1], "stack", d, "--out", out, "--backend", "cpu"],
+                   stdout=subprocess.DEVNULL, env=env, check=True)
+after = resource.getrusage(resource.RUSAGE_CHILDREN)
+cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+print(f"{cpu:.3f}")
 PY
 }
 
@@ -138,7 +143,7 @@ enfuse_med=
 
 {
     echo "allfocus batch figures: $stacks stacks of $planes x 512x512 PNG (mode $mode), $cores cores, medians of $runs runs"
-    echo "per-stack work (allfocus stack, 1 thread, decode+compute+encode), summed: ${work_s[*]} -> $work_med s"
+    echo "per-stack work (CPU time of allfocus stack, 1 thread, whole process), summed: ${work_s[*]} -> $work_med s"
     echo "ideal batch wall = work / $cores cores: $(echo "$work_med / $cores" | bc -l | xargs printf '%.2f') s"
     echo "allfocus batch wall (whole process): ${wall[*]} -> $wall_med s"
     echo "batch wall / ideal, per round: ${ratio[*]} -> median ${ratio_med}x (target <= 1.2)"

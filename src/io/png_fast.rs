@@ -6,14 +6,15 @@
 //! error message.
 //!
 //! **Why by hand.** Decoding a 512×512 grey frame with `png` 0.18 takes about
-//! 0.67 ms. Less than half of that is inflating (fdeflate, used here as well).
+//! 0.67 ms. Less than half of that is inflating (with fdeflate); libdeflate,
+//! used here, inflates 5–20 % faster (the more so on zlib's own streams).
 //! The rest is undoing the row filters. With one byte per pixel, the Avg and
 //! Paeth filters are a serial chain: each byte needs the byte to its left
 //! (3–8 cycles a byte). `png` undoes one row at a time, and no other crate
 //! does better (zune-png was 2× slower here). Here four rows are undone
 //! together, each a column behind the one above. The four chains are
 //! independent, so the core runs them side by side: 0.16 against 0.37 ms a
-//! frame. The whole decode is 1.6× faster. Paeth uses stb_image's
+//! frame. The whole decode is 1.6–1.7× faster. Paeth uses stb_image's
 //! branch-free form of the predictor, as `png` does.
 //!
 //! Checks: every chunk's CRC, the zlib stream's Adler-32, and that the stream
@@ -125,24 +126,19 @@ impl<'a> Parsed<'a> {
     /// The filtered rows, each led by its filter type byte: exactly
     /// `height × (1 + width × bpp)` bytes, or `None`.
     fn inflate(&self) -> Option<Vec<u8>> {
+        let joined;
+        let stream = match self.idat.as_slice() {
+            [one] => one,
+            many => {
+                joined = many.concat();
+                &joined[..]
+            }
+        };
         let mut raw = vec![0u8; self.height * (1 + self.width * self.bpp)];
-        let mut inflater = fdeflate::Decompressor::new();
-        let mut filled = 0;
-        let last = self.idat.len() - 1;
-        for (i, mut chunk) in self.idat.iter().copied().enumerate() {
-            loop {
-                let (used, written) = inflater.read(chunk, &mut raw, filled, i == last).ok()?;
-                filled += written;
-                chunk = &chunk[used..];
-                if inflater.is_done() || (used == 0 && written == 0) {
-                    break;
-                }
-            }
-            if inflater.is_done() {
-                break;
-            }
-        }
-        (inflater.is_done() && filled == raw.len()).then_some(raw)
+        let filled = libdeflater::Decompressor::new()
+            .zlib_decompress(stream, &mut raw)
+            .ok()?;
+        (filled == raw.len()).then_some(raw)
     }
 }
 
@@ -401,29 +397,41 @@ mod tests {
         // A filter type above 4, with a valid CRC and Adler-32.
         let mut raw = vec![0u8; 8 * 9];
         raw[9 * 3] = 5;
-        let mut bad = Vec::from(&SIGNATURE[..]);
-        let mut chunk = |kind: &[u8], data: &[u8]| {
-            bad.extend((data.len() as u32).to_be_bytes());
-            let body = [kind, data].concat();
-            bad.extend(&body);
-            bad.extend(crc32fast::hash(&body).to_be_bytes());
-        };
-        chunk(b"IHDR", &[0, 0, 0, 8, 0, 0, 0, 8, 8, 0, 0, 0, 0]);
-        chunk(b"IDAT", &fdeflate::compress_to_vec(&raw));
-        chunk(b"IEND", &[]);
-        assert!(decode(&bad).is_none());
+        assert!(decode(&png_of(8, 8, &[&fdeflate::compress_to_vec(&raw)])).is_none());
+        // The same file with a valid filter decodes: the test above is not vacuous.
         raw[9 * 3] = 4;
-        let mut good = bad.clone();
-        good.truncate(8 + 25);
-        // (the same file with a valid filter decodes: the test above is not vacuous)
-        let mut chunk2 = |kind: &[u8], data: &[u8]| {
-            good.extend((data.len() as u32).to_be_bytes());
-            let body = [kind, data].concat();
-            good.extend(&body);
-            good.extend(crc32fast::hash(&body).to_be_bytes());
-        };
-        chunk2(b"IDAT", &fdeflate::compress_to_vec(&raw));
-        chunk2(b"IEND", &[]);
+        let good = png_of(8, 8, &[&fdeflate::compress_to_vec(&raw)]);
         assert!(decode(&good).is_some());
+    }
+
+    /// A grey 8-bit PNG made by hand from its zlib stream, in IDAT chunks.
+    fn png_of(w: u8, h: u8, idat: &[&[u8]]) -> Vec<u8> {
+        let mut file = Vec::from(&SIGNATURE[..]);
+        let mut chunk = |kind: &[u8], data: &[u8]| {
+            file.extend((data.len() as u32).to_be_bytes());
+            let body = [kind, data].concat();
+            file.extend(&body);
+            file.extend(crc32fast::hash(&body).to_be_bytes());
+        };
+        chunk(b"IHDR", &[0, 0, 0, w, 0, 0, 0, h, 8, 0, 0, 0, 0]);
+        for data in idat {
+            chunk(b"IDAT", data);
+        }
+        chunk(b"IEND", &[]);
+        file
+    }
+
+    #[test]
+    fn image_data_split_over_chunks() {
+        let raw: Vec<u8> = (0..40 * 41)
+            .map(|i| if i % 41 == 0 { 3 } else { (i * 7) as u8 })
+            .collect();
+        let stream = fdeflate::compress_to_vec(&raw);
+        let whole = decode(&png_of(40, 40, &[&stream])).unwrap();
+        let (a, rest) = stream.split_at(5);
+        let (b, c) = rest.split_at(rest.len() / 2);
+        let split = png_of(40, 40, &[a, b, &[], c]);
+        assert_eq!(decode(&split).as_ref(), Some(&whole));
+        assert_eq!(reference(&split), whole);
     }
 }

@@ -342,11 +342,37 @@ struct Band<L: Lane, P: Pix> {
 }
 
 impl<L: Lane, P: Pix> Band<L, P> {
-    fn new(g: Geometry, y0: usize, y1: usize) -> Self {
-        let n = (y1 - y0) * g.wp;
+    /// A band of rows [y0, y1); its state is allocated by the first job
+    /// that needs it ([`Band::ensure_state`]), on a pool thread, so that the
+    /// bands fault their memory in parallel and not on the caller's thread.
+    fn new(y0: usize, y1: usize) -> Self {
         Band {
             y0,
             y1,
+            best: Vec::new(),
+            plane: Vec::new(),
+            aif: Vec::new(),
+            left: Vec::new(),
+            right: Vec::new(),
+            prev: Vec::new(),
+            sum_lo: Vec::new(),
+            sum_hi: Vec::new(),
+            ring: Vec::new(),
+            vsum: Vec::new(),
+            iqm: Vec::new(),
+            area_scratch: Vec::new(),
+        }
+    }
+
+    /// Allocates the state and scratch rows, unless done before.
+    fn ensure_state(&mut self, g: Geometry) {
+        if !self.best.is_empty() {
+            return;
+        }
+        let n = (self.y1 - self.y0) * g.wp;
+        *self = Band {
+            y0: self.y0,
+            y1: self.y1,
             best: written(n),
             plane: vec![L::UNKNOWN; n],
             aif: written(n),
@@ -361,7 +387,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
             area_scratch: (0..(2 * g.a + 1).ilog2())
                 .map(|_| written(g.wp + 2 * g.a))
                 .collect(),
-        }
+        };
     }
 
     fn reset(&mut self) {
@@ -373,6 +399,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
 
     /// [`Band::process`] compiled for the vector extension the CPU has.
     fn process_dispatch<S: Sample>(&mut self, simd: Simd, g: Geometry, slots: &[Slot<S>]) {
+        self.ensure_state(g);
         match simd {
             Simd::Baseline => self.process(g, slots),
             #[cfg(target_arch = "x86_64")]
@@ -779,7 +806,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         let rows = band_rows(g.h);
         let bands = (0..g.h)
             .step_by(rows)
-            .map(|y0| Band::new(g, y0, (y0 + rows).min(g.h)))
+            .map(|y0| Band::new(y0, (y0 + rows).min(g.h)))
             .collect();
         let rgb = if c.format == PixelFormat::Rgb8 {
             g.wp * g.h
@@ -948,6 +975,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         let (g, simd) = (self.g, self.simd);
         let recip = height_recip(p.planes);
         self.bands.par_iter_mut().zip(parts).for_each(|(b, mut o)| {
+            b.ensure_state(g); // a sweep without frames
             b.finalize_dispatch(simd, g, p, recip, &mut o);
             b.reset();
         });
