@@ -25,8 +25,8 @@
 //! [`Error::Unsupported`].
 //!
 //! **Streaming.** [`FrameSource`] lists its inputs up front and decodes them
-//! lazily, a small window at a time (files of the window in parallel with
-//! rayon), so memory does not grow with the number of planes.
+//! ahead of the caller on the rayon pool, a bounded window of frames at a
+//! time, so memory does not grow with the number of planes.
 //!
 //! **Writing** is atomic: every writer writes `NAME.tmp` and renames it to
 //! `NAME` only when the whole file was written, so a failure never leaves a
@@ -39,6 +39,8 @@ use std::ffi::OsString;
 use std::fs::{self, File};
 use std::io::{BufReader, BufWriter, Cursor, Read, Seek, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{self, AtomicBool};
+use std::sync::Arc;
 
 use crossbeam_channel::{Receiver, Sender};
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -306,7 +308,7 @@ enum Kind {
 
 /// The frames of a focal stack, listed up front and decoded ahead of the
 /// caller: files on the rayon pool, at most a window of frames in flight
-/// (default: twice the rayon threads), so memory stays bounded whatever the
+/// (default: four per rayon thread, at least 8), so memory stays bounded whatever the
 /// number of planes, and decoding overlaps whatever the caller does with the
 /// frames. An iterator of `Result<Frame>` in input order; it ends after the
 /// first error.
@@ -322,6 +324,8 @@ pub struct FrameSource {
     ready: VecDeque<Option<Result<Frame>>>,
     decoded_tx: Sender<(usize, Result<Frame>)>,
     decoded_rx: Receiver<(usize, Result<Frame>)>,
+    /// Set after an error and on drop: decodes not started yet are skipped.
+    cancelled: Arc<AtomicBool>,
     failed: bool,
 }
 
@@ -366,6 +370,7 @@ impl FrameSource {
             ready: VecDeque::new(),
             decoded_tx,
             decoded_rx,
+            cancelled: Arc::new(AtomicBool::new(false)),
             failed: false,
         }
     }
@@ -411,8 +416,12 @@ impl FrameSource {
     fn issue(&mut self) {
         while self.issued < self.len && self.issued < self.next + self.window {
             let (i, path) = (self.issued, self.inputs[self.issued].clone());
-            let tx = self.decoded_tx.clone();
-            rayon::spawn(move || {
+            let (tx, cancelled) = (self.decoded_tx.clone(), Arc::clone(&self.cancelled));
+            // FIFO: from a pool thread too, the frames decode in order.
+            rayon::spawn_fifo(move || {
+                if cancelled.load(atomic::Ordering::Relaxed) {
+                    return; // after an error, or the source is gone
+                }
                 let frame = std::panic::catch_unwind(|| {
                     let bytes = fs::read(&path).map_err(|e| Error::io(&path, e))?;
                     decode_bytes(&path, bytes, true)
@@ -439,7 +448,9 @@ impl FrameSource {
                 match self.decoded_rx.try_recv() {
                     Ok(done) => done,
                     Err(_) => {
-                        rayon::yield_now();
+                        if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                            std::thread::yield_now();
+                        }
                         continue;
                     }
                 }
@@ -468,6 +479,12 @@ impl FrameSource {
     }
 }
 
+impl Drop for FrameSource {
+    fn drop(&mut self) {
+        self.cancelled.store(true, atomic::Ordering::Relaxed);
+    }
+}
+
 impl Iterator for FrameSource {
     type Item = Result<Frame>;
 
@@ -491,6 +508,7 @@ impl Iterator for FrameSource {
         if item.is_err() {
             self.failed = true;
             self.ready.clear();
+            self.cancelled.store(true, atomic::Ordering::Relaxed);
         }
         Some(item)
     }

@@ -1,9 +1,15 @@
 //! A fast decoder for the PNGs focal stacks are stored in: 8/16-bit grey or
 //! RGB, not interlaced. Anything else (palette, alpha, bit depths below 8,
 //! Adam7), and any file it finds malformed, it leaves to the `png` crate
-//! (through `image`). That crate then decodes the file or reports the error.
-//! So this path never accepts a file that `png` rejects, and never changes an
-//! error message.
+//! (through `image`). That crate then decodes the file or reports the error,
+//! with its own message. The fast path takes a file only when its chunks
+//! follow the rules `png` enforces (the header first, the image data in one
+//! run, before it only ancillary chunks whose errors `png` ignores) and every
+//! checksum holds; then it gives the same pixels as `png`. The one kind of
+//! file it takes that `png` refuses: a zlib stream that libdeflate decodes
+//! and fdeflate calls malformed (more code lengths than the format allows,
+//! a Huffman code of a single 1-bit codeword). Only a hand-made stream does
+//! that, and its Adler-32 still proves the data are what was compressed.
 //!
 //! **Why by hand.** Decoding a 512×512 grey frame with `png` 0.18 takes about
 //! 0.67 ms. Less than half of that is inflating (with fdeflate); libdeflate,
@@ -65,33 +71,35 @@ struct Parsed<'a> {
     idat: Vec<&'a [u8]>,
 }
 
+/// Ancillary chunks `png` checks in ways that can fail a decode (animation,
+/// compressed metadata with memory limits, Exif): their files go to `png`.
+const CHECKED_ANCILLARY: [&[u8; 4]; 6] = [b"acTL", b"fcTL", b"fdAT", b"iCCP", b"zTXt", b"iTXt"];
+/// Larger text or Exif chunks go to `png` too (its memory limits).
+const MAX_SKIPPED_CHUNK: usize = 64 << 10;
+
+/// The next chunk of `rest`: its type, its data and what follows; `None`
+/// when truncated, over the spec's 2³¹ − 1 bytes, or its CRC mismatches.
+fn chunk(rest: &[u8]) -> Option<(&[u8], &[u8], &[u8])> {
+    let len = u32::from_be_bytes(rest.get(..4)?.try_into().ok()?);
+    if len > 0x7fff_ffff {
+        return None;
+    }
+    let len = len as usize;
+    let body = rest.get(4..len.checked_add(8)?)?; // type + data
+    let end = len.checked_add(12)?;
+    let crc = u32::from_be_bytes(rest.get(len + 8..end)?.try_into().ok()?);
+    if crc32fast::hash(body) != crc {
+        return None;
+    }
+    let (kind, data) = body.split_at(4);
+    Some((kind, data, &rest[end..]))
+}
+
 impl<'a> Parsed<'a> {
     fn new(bytes: &'a [u8]) -> Option<Self> {
-        let mut rest = bytes.strip_prefix(SIGNATURE)?;
-        let mut header = None;
-        let mut idat = Vec::new();
-        let mut ended = false;
-        while !ended {
-            let len = u32::from_be_bytes(rest.get(..4)?.try_into().ok()?) as usize;
-            let body = rest.get(4..8 + len)?; // type + data
-            let crc = u32::from_be_bytes(rest.get(8 + len..12 + len)?.try_into().ok()?);
-            if crc32fast::hash(body) != crc {
-                return None;
-            }
-            let (kind, data) = body.split_at(4);
-            match kind {
-                b"IHDR" if header.is_none() => header = Some(data),
-                _ if header.is_none() => return None,
-                b"IDAT" => idat.push(data),
-                b"IEND" => ended = true,
-                // Image data must be consecutive chunks.
-                _ if !idat.is_empty() => return None,
-                _ => {}
-            }
-            rest = &rest[12 + len..];
-        }
-        let h = header?;
-        if h.len() != 13 || h[10..13] != [0, 0, 0] || idat.is_empty() {
+        let (kind, h, mut rest) = chunk(bytes.strip_prefix(SIGNATURE)?)?;
+        // The header first, checked before any other chunk is read.
+        if kind != b"IHDR" || h.len() != 13 || h[10..13] != [0, 0, 0] {
             return None; // another compression or filter method, or Adam7
         }
         let width = u32::from_be_bytes(h[0..4].try_into().ok()?) as usize;
@@ -112,6 +120,26 @@ impl<'a> Parsed<'a> {
             .checked_mul(height)?;
         if raw > MAX_RAW_BYTES {
             return None;
+        }
+        let mut idat = Vec::new();
+        loop {
+            let (kind, data, next) = chunk(rest)?;
+            rest = next;
+            let ancillary = kind[0].is_ascii_lowercase();
+            match kind {
+                b"IDAT" => idat.push(data),
+                b"IEND" if !idat.is_empty() => break,
+                // Image data must be consecutive chunks.
+                _ if !idat.is_empty() => return None,
+                // Before the image data: only ancillary chunks whose errors
+                // `png` ignores (gAMA, pHYs, tRNS, tEXt, unknown ones…).
+                // Any critical chunk (PLTE, a second IHDR, unknown ones)
+                // and the checked ancillary ones go to `png`.
+                _ if ancillary
+                    && !CHECKED_ANCILLARY.iter().any(|c| kind == &c[..])
+                    && data.len() <= MAX_SKIPPED_CHUNK => {}
+                _ => return None,
+            }
         }
         Some(Parsed {
             width,
@@ -326,33 +354,110 @@ mod tests {
         }
     }
 
+    /// PNG's unfiltering as the spec writes it (Paeth with pa, pb, pc).
+    fn spec_unfilter(raw: &[u8], row_bytes: usize, bpp: usize) -> Vec<u8> {
+        let rows = raw.len() / (row_bytes + 1);
+        let mut out = vec![0u8; rows * row_bytes];
+        for y in 0..rows {
+            let kind = raw[y * (row_bytes + 1)];
+            for i in 0..row_bytes {
+                let x = raw[y * (row_bytes + 1) + 1 + i] as i32;
+                let at = |yy: Option<usize>, ii: Option<usize>| match (yy, ii) {
+                    (Some(yy), Some(ii)) => out[yy * row_bytes + ii] as i32,
+                    _ => 0,
+                };
+                let (up, left) = (y.checked_sub(1), i.checked_sub(bpp));
+                let (a, b, c) = (at(Some(y), left), at(up, Some(i)), at(up, left));
+                let p = a + b - c;
+                let (pa, pb, pc) = ((p - a).abs(), (p - b).abs(), (p - c).abs());
+                let paeth = if pa <= pb && pa <= pc {
+                    a
+                } else if pb <= pc {
+                    b
+                } else {
+                    c
+                };
+                let pred = [0, a, b, (a + b) / 2, paeth][kind as usize];
+                out[y * row_bytes + i] = (x + pred) as u8;
+            }
+        }
+        out
+    }
+
     #[test]
     fn every_mix_of_serial_filters_in_four_rows() {
-        // Hand-filtered rows: 4 rows of Avg/Paeth in all 16 orders, then a
-        // 5th row, against a one-row-at-a-time unfilter.
-        let w = 37;
-        for mask in 0..16u8 {
-            let mut raw = Vec::new();
-            for y in 0..5u8 {
-                let kind = if y < 4 { 3 + ((mask >> y) & 1) } else { 4 };
-                raw.push(kind);
-                raw.extend((0..w).map(|x| (x as u8).wrapping_mul(37).wrapping_add(y * 91)));
+        // An Up row first (left to the one-row path), then four rows of
+        // Avg/Paeth in all 16 orders (the four-row kernel, under a row of
+        // real data), then Paeth and Sub rows; against the spec.
+        for w in [1, 2, 37] {
+            for mask in 0..16u8 {
+                let mut raw = Vec::new();
+                for y in 0..7u8 {
+                    let kind = match y {
+                        0 => 2,
+                        1..=4 => 3 + ((mask >> (y - 1)) & 1),
+                        5 => 4,
+                        _ => 1,
+                    };
+                    raw.push(kind);
+                    raw.extend((0..w).map(|x| (x as u8).wrapping_mul(37).wrapping_add(y * 91)));
+                }
+                let mut fast = vec![0u8; w * 7];
+                unfilter(&raw, &mut fast, w, 1).unwrap();
+                assert_eq!(
+                    fast,
+                    spec_unfilter(&raw, w, 1),
+                    "width {w}, filters {mask:04b}"
+                );
             }
-            let mut fast = vec![0u8; w * 5];
-            unfilter(&raw, &mut fast, w, 1).unwrap();
-            let mut slow = vec![0u8; w * 5];
-            let zeros = vec![0u8; w];
-            for y in 0..5 {
-                let (done, cur) = slow.split_at_mut(y * w);
-                let prev = if y == 0 {
-                    &zeros[..]
-                } else {
-                    &done[(y - 1) * w..]
-                };
-                let row = &raw[y * (w + 1)..][..w + 1];
-                unfilter_row::<1>(row[0], &row[1..], prev, &mut cur[..w]).unwrap();
+        }
+        // Two and three bytes per pixel, every filter.
+        for bpp in [2, 3, 6] {
+            let w = 11 * bpp;
+            let raw: Vec<u8> = (0..10 * (w + 1))
+                .map(|i| {
+                    if i % (w + 1) == 0 {
+                        (i / (w + 1) % 5) as u8
+                    } else {
+                        (i * 29 % 251) as u8
+                    }
+                })
+                .collect();
+            let mut fast = vec![0u8; w * 10];
+            unfilter(&raw, &mut fast, w, bpp).unwrap();
+            assert_eq!(fast, spec_unfilter(&raw, w, bpp), "bpp {bpp}");
+        }
+    }
+
+    #[test]
+    fn files_png_rejects_are_left_to_it() {
+        let raw: Vec<u8> = (0..8 * 9)
+            .map(|i| if i % 9 == 0 { 4 } else { i as u8 })
+            .collect();
+        let stream = fdeflate::compress_to_vec(&raw);
+        let ihdr = [0, 0, 0, 8, 0, 0, 0, 8, 8, 0, 0, 0, 0];
+        let cases: [(&[u8; 4], Vec<u8>, bool); 8] = [
+            (b"gAMA", 45455u32.to_be_bytes().to_vec(), true),
+            (b"tEXt", b"Comment\0hello".to_vec(), true),
+            (b"prVt", vec![1, 2, 3], true),  // unknown, ancillary
+            (b"IHDR", ihdr.to_vec(), false), // a second header
+            (b"ABCD", vec![0], false),       // unknown, critical
+            (b"PLTE", vec![1, 2], false),    // a palette of 2/3 of an entry
+            (b"fcTL", vec![0; 5], false),
+            (b"tEXt", vec![b'a'; MAX_SKIPPED_CHUNK + 1], false),
+        ];
+        for (kind, data, fast) in cases {
+            let file = png_with(8, 8, &[(kind, &data)], &[&stream]);
+            let name = String::from_utf8_lossy(kind);
+            match decode(&file) {
+                Some(frame) => {
+                    assert!(fast, "{name}: the fast path took it");
+                    assert_eq!(frame, reference(&file), "{name}");
+                }
+                None => assert!(!fast, "{name}: left to png"),
             }
-            assert_eq!(fast, slow, "filters {mask:04b}");
+            // Whatever the fast path takes, png takes too.
+            assert!(decode(&file).is_none() || image::load_from_memory(&file).is_ok());
         }
     }
 
@@ -406,6 +511,11 @@ mod tests {
 
     /// A grey 8-bit PNG made by hand from its zlib stream, in IDAT chunks.
     fn png_of(w: u8, h: u8, idat: &[&[u8]]) -> Vec<u8> {
+        png_with(w, h, &[], idat)
+    }
+
+    /// [`png_of`] with chunks between the header and the image data.
+    fn png_with(w: u8, h: u8, before: &[(&[u8; 4], &[u8])], idat: &[&[u8]]) -> Vec<u8> {
         let mut file = Vec::from(&SIGNATURE[..]);
         let mut chunk = |kind: &[u8], data: &[u8]| {
             file.extend((data.len() as u32).to_be_bytes());
@@ -414,6 +524,9 @@ mod tests {
             file.extend(crc32fast::hash(&body).to_be_bytes());
         };
         chunk(b"IHDR", &[0, 0, 0, w, 0, 0, 0, h, 8, 0, 0, 0, 0]);
+        for (kind, data) in before {
+            chunk(&kind[..], data);
+        }
         for data in idat {
             chunk(b"IDAT", data);
         }

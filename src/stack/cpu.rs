@@ -25,6 +25,7 @@
 use std::any::Any;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use rayon::prelude::*;
 
@@ -758,9 +759,14 @@ fn finalize_block<L: Lane>(p: &SweepParams, recip: u64, st: &FinalState<'_, L>, 
 /// the caller copies the next frames into the other set of slots meanwhile.
 /// The copy (grey frames are copied on the calling thread) is then no longer
 /// serial with the processing, which would leave the pool idle during every
-/// copy. At most one job is in flight, and whatever needs the bands (the next
-/// batch, [`Engine::finish`], drop) waits for it first, so batches are still
-/// processed one after the other, in push order: the results do not change.
+/// copy. When the next batch is full while the job still runs, it is handed
+/// to that job ([`Handoff`]), which goes on with it as soon as it is done with
+/// its own and gives the caller the slots it has finished with: the pool does
+/// not wait for the caller's thread to wake up and start a job at every batch
+/// (on this 2-core VM that idled both cores about 7 % of the time). One job
+/// at a time holds the bands and processes the batches in push order, and
+/// whatever needs the bands ([`Engine::finish`], drop) waits for it first:
+/// the results do not change.
 struct Engine<L: Lane, S: Sample, P: Pix> {
     g: Geometry,
     measure: FocusMeasure,
@@ -775,16 +781,39 @@ struct Engine<L: Lane, S: Sample, P: Pix> {
     simd: Simd,
     /// Whether a job holds the bands and the spare batch.
     in_flight: bool,
-    /// A job hands the bands and its batch back on this channel.
+    /// The batch handed to the job in flight, if it still runs.
+    handoff: Arc<Mutex<Handoff<S>>>,
+    /// A job hands back finished batches and, when it ends, the bands.
     done_tx: SyncSender<Done<L, S, P>>,
     done_rx: Receiver<Done<L, S, P>>,
 }
 
-/// What a job hands back: the bands, its batch, and its panic if it had one.
-struct Done<L: Lane, S: Sample, P: Pix> {
-    bands: Vec<Band<L, P>>,
-    slots: Vec<Slot<S>>,
-    panic: Option<Box<dyn Any + Send>>,
+/// A full batch waiting for the running job, and whether a job runs: the job
+/// reads both under the lock before it ends, so a batch put here while
+/// `running` is always picked up.
+struct Handoff<S> {
+    running: bool,
+    next: Option<(Vec<Slot<S>>, usize)>,
+}
+
+/// What a job hands back.
+enum Done<L: Lane, S: Sample, P: Pix> {
+    /// It went on with the handed-over batch: the slots it finished with.
+    Taken(Vec<Slot<S>>),
+    /// It ended: the bands, its last batch, a handed-over batch it did not
+    /// process (only after a panic), and its panic if it had one.
+    Ended {
+        bands: Vec<Band<L, P>>,
+        slots: Vec<Slot<S>>,
+        unprocessed: Option<Vec<Slot<S>>>,
+        panic: Option<Box<dyn Any + Send>>,
+    },
+}
+
+/// The hand-over cell; a job that panicked released it first, so a poisoned
+/// lock holds consistent data.
+fn lock<S>(handoff: &Mutex<Handoff<S>>) -> MutexGuard<'_, Handoff<S>> {
+    handoff.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Rows per band: enough bands to balance the threads, few enough halo rows.
@@ -824,8 +853,9 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                 })
                 .collect()
         };
-        // One job in flight at a time: a send never blocks.
-        let (done_tx, done_rx) = sync_channel(1);
+        // One job at a time, which sends at most one `Taken` the caller has
+        // not received yet and then `Ended`: a send never blocks.
+        let (done_tx, done_rx) = sync_channel(2);
         Engine {
             g,
             measure: c.measure,
@@ -836,6 +866,10 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
             filled: 0,
             simd: simd_level(),
             in_flight: false,
+            handoff: Arc::new(Mutex::new(Handoff {
+                running: false,
+                next: None,
+            })),
             done_tx,
             done_rx,
         }
@@ -895,29 +929,69 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         if self.filled == 0 {
             return;
         }
-        self.wait();
-        let (g, simd, n) = (self.g, self.simd, self.filled);
+        let n = self.filled;
+        self.filled = 0;
+        if self.in_flight {
+            let mut handoff = lock(&self.handoff);
+            if handoff.running {
+                // The job goes on with this batch and hands back the one it
+                // finishes: refill that.
+                handoff.next = Some((std::mem::take(&mut self.slots), n));
+                drop(handoff);
+                #[cfg(test)]
+                tests::HANDOFFS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                match self.recv() {
+                    Done::Taken(slots) => self.slots = slots,
+                    ended => {
+                        let panic = self.ended(ended);
+                        resume_unwind(panic.expect("a job ends early only on a panic"));
+                    }
+                }
+                return;
+            }
+            drop(handoff);
+            self.wait();
+        }
+        let (g, simd) = (self.g, self.simd);
         let mut bands = std::mem::take(&mut self.bands);
         let slots = std::mem::replace(&mut self.slots, std::mem::take(&mut self.spare));
-        let done = self.done_tx.clone();
+        let (done, handoff) = (self.done_tx.clone(), Arc::clone(&self.handoff));
+        lock(&handoff).running = true;
         rayon::spawn(move || {
-            // A panic goes back to the engine's thread, as it would from
-            // `par_iter_mut` there (rayon would abort the process).
-            let panic = catch_unwind(AssertUnwindSafe(|| {
-                bands
-                    .par_iter_mut()
-                    .for_each(|b| b.process_dispatch(simd, g, &slots[..n]))
-            }))
-            .err();
-            // Fails only once the engine is gone; the job then drops all.
-            let _ = done.send(Done {
-                bands,
-                slots,
-                panic,
-            });
+            let (mut slots, mut n) = (slots, n);
+            loop {
+                // A panic goes back to the engine's thread, as it would from
+                // `par_iter_mut` there (rayon would abort the process).
+                let panic = catch_unwind(AssertUnwindSafe(|| {
+                    bands
+                        .par_iter_mut()
+                        .for_each(|b| b.process_dispatch(simd, g, &slots[..n]))
+                }))
+                .err();
+                let mut h = lock(&handoff);
+                match h.next.take() {
+                    Some((next, next_n)) if panic.is_none() => {
+                        drop(h);
+                        // Fails only once the engine is gone; the job then
+                        // drops all.
+                        let _ = done.send(Done::Taken(std::mem::replace(&mut slots, next)));
+                        n = next_n;
+                    }
+                    unprocessed => {
+                        h.running = false;
+                        drop(h);
+                        let _ = done.send(Done::Ended {
+                            bands,
+                            slots,
+                            unprocessed: unprocessed.map(|(slots, _)| slots),
+                            panic,
+                        });
+                        return;
+                    }
+                }
+            }
         });
         self.in_flight = true;
-        self.filled = 0;
     }
 
     /// Waits for the job in flight, if any, and takes the bands and its batch
@@ -933,27 +1007,50 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         if !self.in_flight {
             return None;
         }
-        self.in_flight = false;
-        let done = if rayon::current_thread_index().is_some() {
-            // On a pool thread (the caller is itself in a rayon job), a
-            // blocking wait could hold the thread the job needs (a pool of
-            // one): run the pool's work meanwhile, the job's included.
-            loop {
-                if let Ok(done) = self.done_rx.try_recv() {
-                    break done;
-                }
-                if rayon::yield_now() != Some(rayon::Yield::Executed) {
-                    std::thread::yield_now();
-                }
-            }
-        } else {
-            self.done_rx
+        let done = self.recv();
+        self.ended(done)
+    }
+
+    /// The job's next message. On a pool thread (the caller is itself in a
+    /// rayon job), a blocking wait could hold the thread the job needs (a
+    /// pool of one): run the pool's work meanwhile, the job's included.
+    fn recv(&self) -> Done<L, S, P> {
+        if rayon::current_thread_index().is_none() {
+            return self
+                .done_rx
                 .recv()
-                .expect("the engine holds a sender, and a job always sends")
+                .expect("the engine holds a sender, and a job always sends");
+        }
+        loop {
+            if let Ok(done) = self.done_rx.try_recv() {
+                return done;
+            }
+            if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                std::thread::yield_now();
+            }
+        }
+    }
+
+    /// Takes back what an ended job returns; its panic, if it had one.
+    fn ended(&mut self, done: Done<L, S, P>) -> Option<Box<dyn Any + Send>> {
+        // `flush` receives every `Taken` right after its hand-over, so the
+        // next message of a job is `Ended`.
+        let Done::Ended {
+            bands,
+            slots,
+            unprocessed,
+            panic,
+        } = done
+        else {
+            unreachable!("a batch handed over is taken back by flush")
         };
-        self.bands = done.bands;
-        self.spare = done.slots;
-        done.panic
+        self.in_flight = false;
+        self.bands = bands;
+        self.spare = slots;
+        if let Some(slots) = unprocessed {
+            self.slots = slots;
+        }
+        panic
     }
 
     /// Flushes the batch, finalises every pixel into `out` and resets the state.
@@ -1387,4 +1484,63 @@ fn finish_engine<L: Lane, S: Sample, P: Pix>(
     out.depth_um = o.depth;
     out.confidence = o.confidence;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use crate::frame::{Frame, PixelFormat};
+    use crate::stack::{reference::stack_reference, Backend, StackConfig, Stacker};
+
+    /// Batches handed to a running job, over every engine of the process.
+    pub(super) static HANDOFFS: AtomicUsize = AtomicUsize::new(0);
+
+    #[test]
+    fn batches_handed_to_the_running_job_give_the_reference() {
+        // On a pool of one, the caller runs on the pool's thread: the job
+        // spawned by the first flush cannot start before the caller waits,
+        // so every later flush finds it running and hands its batch over.
+        let (w, h, n) = (45u32, 23u32, 29usize);
+        let mut st = 0x9e37_79b9_7f4a_7c15u64;
+        let frames: Vec<Frame> = (0..n)
+            .map(|_| {
+                let v = (0..w * h)
+                    .map(|_| {
+                        st = st
+                            .wrapping_mul(6364136223846793005)
+                            .wrapping_add(1442695040888963407);
+                        (st >> 56) as u8
+                    })
+                    .collect();
+                Frame::gray8(w, h, v).unwrap()
+            })
+            .collect();
+        for a in [2, 7] {
+            let mut cfg = StackConfig::new(w, h, PixelFormat::Gray8, n);
+            cfg.focus.area_radius = a;
+            let views: Vec<_> = frames.iter().map(|f| f.view()).collect();
+            let want = stack_reference(&cfg, &views).unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap();
+            let before = HANDOFFS.load(Ordering::Relaxed);
+            let got = pool.install(|| {
+                let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+                for (k, f) in frames.iter().enumerate() {
+                    s.push(f, k).unwrap();
+                }
+                s.finish().unwrap()
+            });
+            assert!(
+                HANDOFFS.load(Ordering::Relaxed) >= before + 2,
+                "a = {a}: no hand-over"
+            );
+            assert_eq!(got.index, want.index, "a = {a}");
+            assert_eq!(got.aif, want.aif, "a = {a}");
+            assert_eq!(got.height_map, want.height_map, "a = {a}");
+            assert_eq!(got.peak, want.peak, "a = {a}");
+        }
+    }
 }
