@@ -153,7 +153,7 @@ pub fn auto_adapter() -> AutoPick {
     let info = adapter.get_info();
     if info.device_type == wgpu::DeviceType::Cpu {
         return AutoPick::Cpu(format!(
-            "auto: only a software adapter ({}, {:?}) was found; the CPU path is about 13x faster on the same cores",
+            "auto: only a software adapter ({}, {:?}) was found; the CPU path is about 14x faster on the same cores",
             info.name, info.backend
         ));
     }
