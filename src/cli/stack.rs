@@ -106,6 +106,7 @@ pub struct Parameters {
 pub struct Timings {
     /// Choosing and initialising the backend (adapter probe, pipelines).
     pub setup_s: f64,
+    /// Waiting for decoded frames (they are decoded ahead, on the pool).
     pub decode_s: f64,
     pub compute_s: f64,
     pub encode_s: f64,
