@@ -4,7 +4,8 @@
 //! (through `image`). That crate then decodes the file or reports the error,
 //! with its own message. The fast path takes a file only when its chunks
 //! follow the rules `png` enforces (the header first, the image data in one
-//! run, before it only ancillary chunks whose errors `png` ignores) and every
+//! run, before it only ancillary chunks whose errors `png` ignores, 64 KiB of
+//! them at most) and every
 //! checksum holds; then it gives the same pixels as `png`. The one kind of
 //! file it takes that `png` refuses: a zlib stream that libdeflate decodes
 //! and fdeflate calls malformed (more code lengths than the format allows,
@@ -71,11 +72,14 @@ struct Parsed<'a> {
     idat: Vec<&'a [u8]>,
 }
 
-/// Ancillary chunks `png` checks in ways that can fail a decode (animation,
-/// compressed metadata with memory limits, Exif): their files go to `png`.
-const CHECKED_ANCILLARY: [&[u8; 4]; 6] = [b"acTL", b"fcTL", b"fdAT", b"iCCP", b"zTXt", b"iTXt"];
-/// Larger text or Exif chunks go to `png` too (its memory limits).
-const MAX_SKIPPED_CHUNK: usize = 64 << 10;
+/// Ancillary chunks `png` checks in ways that fail a decode (animation):
+/// their files go to `png`.
+const CHECKED_ANCILLARY: [&[u8; 4]; 3] = [b"acTL", b"fcTL", b"fdAT"];
+/// The most bytes of other chunks skipped before the image data. `png` keeps
+/// metadata (inflating iCCP, zTXt and iTXt, at most 1032× their size) within
+/// `image`'s memory limit of 512 MiB, and fails a file that exceeds it: this
+/// cap keeps every skipped file far below it, and larger ones go to `png`.
+const MAX_SKIPPED: usize = 64 << 10;
 
 /// The next chunk of `rest`: its type, its data and what follows; `None`
 /// when truncated, over the spec's 2³¹ − 1 bytes, or its CRC mismatches.
@@ -121,7 +125,7 @@ impl<'a> Parsed<'a> {
         if raw > MAX_RAW_BYTES {
             return None;
         }
-        let mut idat = Vec::new();
+        let (mut idat, mut skipped) = (Vec::new(), 0);
         loop {
             let (kind, data, next) = chunk(rest)?;
             rest = next;
@@ -131,13 +135,17 @@ impl<'a> Parsed<'a> {
                 b"IEND" if !idat.is_empty() => break,
                 // Image data must be consecutive chunks.
                 _ if !idat.is_empty() => return None,
-                // Before the image data: only ancillary chunks whose errors
-                // `png` ignores (gAMA, pHYs, tRNS, tEXt, unknown ones…).
-                // Any critical chunk (PLTE, a second IHDR, unknown ones)
-                // and the checked ancillary ones go to `png`.
-                _ if ancillary
-                    && !CHECKED_ANCILLARY.iter().any(|c| kind == &c[..])
-                    && data.len() <= MAX_SKIPPED_CHUNK => {}
+                // Before the image data: only ancillary chunks, whose errors
+                // `png` ignores (gAMA, pHYs, tRNS, iCCP, tEXt, unknown
+                // ones…), up to MAX_SKIPPED bytes in all. Any critical chunk
+                // (PLTE, a second IHDR, unknown ones) and the animation
+                // chunks go to `png`.
+                _ if ancillary && !CHECKED_ANCILLARY.iter().any(|c| kind == &c[..]) => {
+                    skipped += data.len();
+                    if skipped > MAX_SKIPPED {
+                        return None;
+                    }
+                }
                 _ => return None,
             }
         }
@@ -436,15 +444,23 @@ mod tests {
             .collect();
         let stream = fdeflate::compress_to_vec(&raw);
         let ihdr = [0, 0, 0, 8, 0, 0, 0, 8, 8, 0, 0, 0, 0];
-        let cases: [(&[u8; 4], Vec<u8>, bool); 8] = [
+        let cases: [(&[u8; 4], Vec<u8>, bool); 10] = [
             (b"gAMA", 45455u32.to_be_bytes().to_vec(), true),
             (b"tEXt", b"Comment\0hello".to_vec(), true),
-            (b"prVt", vec![1, 2, 3], true),  // unknown, ancillary
+            (b"prVt", vec![1, 2, 3], true), // unknown, ancillary
+            // A colour profile (name, method 0, zlib stream), and a broken
+            // one, which png ignores.
+            (
+                b"iCCP",
+                [&b"icc\0\0"[..], &fdeflate::compress_to_vec(&[7; 300])].concat(),
+                true,
+            ),
+            (b"iCCP", b"icc\0\0garbage".to_vec(), true),
             (b"IHDR", ihdr.to_vec(), false), // a second header
             (b"ABCD", vec![0], false),       // unknown, critical
             (b"PLTE", vec![1, 2], false),    // a palette of 2/3 of an entry
             (b"fcTL", vec![0; 5], false),
-            (b"tEXt", vec![b'a'; MAX_SKIPPED_CHUNK + 1], false),
+            (b"tEXt", vec![b'a'; MAX_SKIPPED + 1], false),
         ];
         for (kind, data, fast) in cases {
             let file = png_with(8, 8, &[(kind, &data)], &[&stream]);
