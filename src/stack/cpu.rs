@@ -303,19 +303,6 @@ fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L
     }
 }
 
-/// `n` default values, written now. A zeroed `vec!` maps the kernel's zero
-/// page, so the first write to each page after a read (the running maximum,
-/// the sums) is a copy-on-write fault that flushes the TLB of every core:
-/// that was a quarter of the time of a whole `allfocus stack` run. Written
-/// first, each page takes one plain fault instead.
-fn written<T: Default + Copy>(n: usize) -> Vec<T> {
-    let mut v = vec![T::default(); n];
-    // `black_box`: the buffer is known to be zero, and the fill could
-    // otherwise be left out.
-    std::hint::black_box(&mut v[..]).fill(T::default());
-    v
-}
-
 /// A row band's share of the sweep state, and its scratch rows.
 struct Band<L: Lane, P: Pix> {
     /// Image rows [y0, y1) owned by the band; state rows are `wp` wide.
@@ -343,52 +330,66 @@ struct Band<L: Lane, P: Pix> {
 }
 
 impl<L: Lane, P: Pix> Band<L, P> {
-    /// A band of rows [y0, y1); its state is allocated by the first job
-    /// that needs it ([`Band::ensure_state`]), on a pool thread, so that the
-    /// bands fault their memory in parallel and not on the caller's thread.
-    fn new(y0: usize, y1: usize) -> Self {
+    /// A band of rows [y0, y1), its state reserved but not yet written.
+    ///
+    /// The memory is reserved here, on the engine's thread: it then comes
+    /// from that thread's malloc arena. (Allocated by the pool's threads, the
+    /// state of the successive stacks of a batch spread over their arenas,
+    /// and the batch's peak memory grew with the number of stacks: 1.17× at
+    /// 200 stacks against 10.) It is written by the first job that needs it
+    /// ([`Band::ensure_state`]), on the pool, so that the bands take their
+    /// page faults in parallel rather than on the caller's thread, and
+    /// written before it is read: a zeroed allocation maps the kernel's zero
+    /// page, and the first write after a read (the running maximum, the sums)
+    /// would be a copy-on-write fault that flushes the TLB of every core (a
+    /// quarter of the time of a whole `allfocus stack` run).
+    fn new(g: Geometry, y0: usize, y1: usize) -> Self {
+        let (n, ring, row) = ((y1 - y0) * g.wp, (2 * g.a + 1) * g.wp, g.wp + 2 * g.a);
         Band {
             y0,
             y1,
-            best: Vec::new(),
-            plane: Vec::new(),
-            aif: Vec::new(),
-            left: Vec::new(),
-            right: Vec::new(),
-            prev: Vec::new(),
-            sum_lo: Vec::new(),
-            sum_hi: Vec::new(),
-            ring: Vec::new(),
-            vsum: Vec::new(),
-            iqm: Vec::new(),
-            area_scratch: Vec::new(),
+            best: Vec::with_capacity(n),
+            plane: Vec::with_capacity(n),
+            aif: Vec::with_capacity(n),
+            left: Vec::with_capacity(n),
+            right: Vec::with_capacity(n),
+            prev: Vec::with_capacity(n),
+            sum_lo: Vec::with_capacity(n),
+            sum_hi: Vec::with_capacity(n),
+            ring: (0..BATCH).map(|_| Vec::with_capacity(ring)).collect(),
+            vsum: (0..BATCH).map(|_| Vec::with_capacity(row)).collect(),
+            iqm: Vec::with_capacity(BATCH * g.wp),
+            area_scratch: (0..(2 * g.a + 1).ilog2())
+                .map(|_| Vec::with_capacity(row))
+                .collect(),
         }
     }
 
-    /// Allocates the state and scratch rows, unless done before.
+    /// Writes the initial state and scratch rows, unless done before.
     fn ensure_state(&mut self, g: Geometry) {
         if !self.best.is_empty() {
             return;
         }
-        let n = (self.y1 - self.y0) * g.wp;
-        *self = Band {
-            y0: self.y0,
-            y1: self.y1,
-            best: written(n),
-            plane: vec![L::UNKNOWN; n],
-            aif: written(n),
-            left: vec![L::UNKNOWN; n],
-            right: vec![L::UNKNOWN; n],
-            prev: written(n),
-            sum_lo: written(n),
-            sum_hi: written(n),
-            ring: (0..BATCH).map(|_| written((2 * g.a + 1) * g.wp)).collect(),
-            vsum: (0..BATCH).map(|_| written(g.wp + 2 * g.a)).collect(),
-            iqm: written(BATCH * g.wp),
-            area_scratch: (0..(2 * g.a + 1).ilog2())
-                .map(|_| written(g.wp + 2 * g.a))
-                .collect(),
-        };
+        let (n, ring, row) = (
+            (self.y1 - self.y0) * g.wp,
+            (2 * g.a + 1) * g.wp,
+            g.wp + 2 * g.a,
+        );
+        let zero = L::default();
+        self.best.resize(n, zero);
+        self.plane.resize(n, L::UNKNOWN);
+        self.aif.resize(n, P::default());
+        self.left.resize(n, L::UNKNOWN);
+        self.right.resize(n, L::UNKNOWN);
+        self.prev.resize(n, zero);
+        self.sum_lo.resize(n, zero);
+        self.sum_hi.resize(n, zero);
+        self.ring.iter_mut().for_each(|v| v.resize(ring, zero));
+        self.vsum.iter_mut().for_each(|v| v.resize(row, zero));
+        self.iqm.resize(BATCH * g.wp, zero);
+        self.area_scratch
+            .iter_mut()
+            .for_each(|v| v.resize(row, zero));
     }
 
     fn reset(&mut self) {
@@ -836,7 +837,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         let rows = band_rows(g.h);
         let bands = (0..g.h)
             .step_by(rows)
-            .map(|y0| Band::new(y0, (y0 + rows).min(g.h)))
+            .map(|y0| Band::new(g, y0, (y0 + rows).min(g.h)))
             .collect();
         let rgb = if c.format == PixelFormat::Rgb8 {
             g.wp * g.h
@@ -923,9 +924,11 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         }
     }
 
-    /// Starts processing the frames waiting in the batch: waits for the job
-    /// in flight, then hands the bands and the batch to a new one on the pool
-    /// and goes on with the other batch.
+    /// Starts processing the frames waiting in the batch: hands it to the
+    /// job in flight if that still runs (and waits for the batch it is done
+    /// with), or else waits for the job to end and hands the bands and the
+    /// batch to a new one on the pool; then goes on with the other batch. (A
+    /// job's panic resumes here; the batch is then dropped with the sweep.)
     fn flush(&mut self) {
         if self.filled == 0 {
             return;
@@ -940,7 +943,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                 handoff.next = Some((std::mem::take(&mut self.slots), n));
                 drop(handoff);
                 #[cfg(test)]
-                tests::HANDOFFS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                tests::HANDOFFS.with(|c| c.set(c.get() + 1));
                 match self.recv() {
                     Done::Taken(slots) => self.slots = slots,
                     ended => {
@@ -964,6 +967,8 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                 // A panic goes back to the engine's thread, as it would from
                 // `par_iter_mut` there (rayon would abort the process).
                 let panic = catch_unwind(AssertUnwindSafe(|| {
+                    #[cfg(test)]
+                    tests::injected_fault();
                     bands
                         .par_iter_mut()
                         .for_each(|b| b.process_dispatch(simd, g, &slots[..n]))
@@ -1489,22 +1494,34 @@ fn finish_engine<L: Lane, S: Sample, P: Pix>(
 
 #[cfg(test)]
 mod tests {
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::cell::Cell;
+    use std::panic::{catch_unwind, AssertUnwindSafe};
 
     use crate::frame::{Frame, PixelFormat};
     use crate::stack::{reference::stack_reference, Backend, StackConfig, Stacker};
 
-    /// Batches handed to a running job, over every engine of the process.
-    pub(super) static HANDOFFS: AtomicUsize = AtomicUsize::new(0);
+    thread_local! {
+        /// Batches this thread handed to a running job.
+        pub(super) static HANDOFFS: Cell<usize> = const { Cell::new(0) };
+        /// Jobs' batches on this thread until an injected panic; `None`: none.
+        static FAULT_IN: Cell<Option<usize>> = const { Cell::new(None) };
+    }
 
-    #[test]
-    fn batches_handed_to_the_running_job_give_the_reference() {
-        // On a pool of one, the caller runs on the pool's thread: the job
-        // spawned by the first flush cannot start before the caller waits,
-        // so every later flush finds it running and hands its batch over.
-        let (w, h, n) = (45u32, 23u32, 29usize);
+    /// Panics in a job's batch when [`FAULT_IN`] counts down to zero.
+    pub(super) fn injected_fault() {
+        FAULT_IN.with(|f| match f.get() {
+            Some(0) => {
+                f.set(None);
+                panic!("injected fault");
+            }
+            Some(k) => f.set(Some(k - 1)),
+            None => {}
+        });
+    }
+
+    fn noise(w: u32, h: u32, n: usize) -> Vec<Frame> {
         let mut st = 0x9e37_79b9_7f4a_7c15u64;
-        let frames: Vec<Frame> = (0..n)
+        (0..n)
             .map(|_| {
                 let v = (0..w * h)
                     .map(|_| {
@@ -1516,32 +1533,76 @@ mod tests {
                     .collect();
                 Frame::gray8(w, h, v).unwrap()
             })
-            .collect();
+            .collect()
+    }
+
+    fn one_thread() -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+    }
+
+    #[test]
+    fn batches_handed_to_the_running_job_give_the_reference() {
+        // On a pool of one, the caller runs on the pool's thread: the job
+        // spawned by a flush cannot start before the caller waits, so the
+        // next flush finds it running and hands its batch over. With 29
+        // frames: flush 1 starts a job, flush 2 hands over (and its wait
+        // runs the job through both batches), flush 3 starts a new job, and
+        // the partial flush of `finish` hands over again.
+        let (w, h, n) = (45u32, 23u32, 29usize);
+        let frames = noise(w, h, n);
         for a in [2, 7] {
             let mut cfg = StackConfig::new(w, h, PixelFormat::Gray8, n);
             cfg.focus.area_radius = a;
             let views: Vec<_> = frames.iter().map(|f| f.view()).collect();
             let want = stack_reference(&cfg, &views).unwrap();
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(1)
-                .build()
-                .unwrap();
-            let before = HANDOFFS.load(Ordering::Relaxed);
-            let got = pool.install(|| {
+            let (got, handoffs) = one_thread().install(|| {
+                let before = HANDOFFS.with(Cell::get);
                 let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
                 for (k, f) in frames.iter().enumerate() {
                     s.push(f, k).unwrap();
                 }
-                s.finish().unwrap()
+                (s.finish().unwrap(), HANDOFFS.with(Cell::get) - before)
             });
-            assert!(
-                HANDOFFS.load(Ordering::Relaxed) >= before + 2,
-                "a = {a}: no hand-over"
-            );
+            assert_eq!(handoffs, 2, "a = {a}");
             assert_eq!(got.index, want.index, "a = {a}");
             assert_eq!(got.aif, want.aif, "a = {a}");
             assert_eq!(got.height_map, want.height_map, "a = {a}");
             assert_eq!(got.peak, want.peak, "a = {a}");
+            // The neighbours and the running sum see every frame once, in
+            // order: a batch lost, repeated or reordered changes these.
+            assert_eq!(got.depth_um, want.depth_um, "a = {a}");
+            assert_eq!(got.confidence, want.confidence, "a = {a}");
+        }
+    }
+
+    #[test]
+    fn a_job_panic_with_a_batch_handed_over_reaches_the_caller_and_drop_is_clean() {
+        let (w, h, n) = (33u32, 17u32, 29usize);
+        let frames = noise(w, h, n);
+        let cfg = StackConfig::new(w, h, PixelFormat::Gray8, n);
+        // Fault 0: the job's own batch panics while the next one waits,
+        // handed over (it comes back unprocessed, the panic in that flush).
+        // Fault 1: the handed-over batch itself panics (the panic comes back
+        // at the next flush, from the job's end).
+        for fault in [0, 1] {
+            one_thread().install(|| {
+                FAULT_IN.with(|f| f.set(Some(fault)));
+                let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+                let pushed = catch_unwind(AssertUnwindSafe(|| {
+                    for (k, f) in frames.iter().enumerate() {
+                        s.push(f, k).unwrap();
+                    }
+                }));
+                assert!(pushed.is_err(), "fault {fault}: the panic reached push");
+                FAULT_IN.with(|f| assert_eq!(f.get(), None, "fault {fault} fired"));
+                // The engine is whole again: finishing and dropping it
+                // neither hang nor panic.
+                let _ = s.finish();
+                drop(s);
+            });
         }
     }
 }
