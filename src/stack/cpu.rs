@@ -285,21 +285,39 @@ fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L
             cur[x] = prev[x].wadd(prev[x + half]);
         }
     }
-    // The window's binary digits, one pass over the row each: a block-wise
-    // accumulator over a run-time number of terms stayed on the stack.
-    let mut offset = 0;
+    // The window's binary digits, added in one pass (a window below 64 has
+    // at most 6; MAX_AREA_RADIUS allows 33): the number of terms is a
+    // constant of each loop, so that its block accumulator stays in
+    // registers (over a run-time number of terms it stayed on the stack).
+    const _: () = assert!(2 * crate::focus::MAX_AREA_RADIUS + 1 < 64);
+    let mut terms: [&[L]; 6] = [&[]; 6];
+    let (mut count, mut offset) = (0, 0);
     for j in (0..=levels).rev() {
         if window >> j & 1 == 1 {
-            let t = &(if j == 0 { v } else { &scratch[j - 1] })[offset..offset + n];
-            if offset == 0 {
-                out.copy_from_slice(t);
-            } else {
-                for (o, &t) in out.iter_mut().zip(t) {
-                    *o = o.wadd(t);
+            terms[count] = &(if j == 0 { v } else { &scratch[j - 1] })[offset..offset + n];
+            (count, offset) = (count + 1, offset + (1 << j));
+        }
+    }
+    fn add<L: Lane, const K: usize>(terms: &[&[L]], out: &mut [L]) {
+        let terms: &[&[L]; K] = terms[..K].try_into().expect("K terms");
+        for x0 in (0..out.len()).step_by(BLOCK) {
+            let mut acc: [L; BLOCK] = *block(terms[0], x0);
+            for t in &terms[1..] {
+                let t: &[L; BLOCK] = block(t, x0);
+                for i in 0..BLOCK {
+                    acc[i] = acc[i].wadd(t[i]);
                 }
             }
-            offset += 1 << j;
+            *block_mut(out, x0) = acc;
         }
+    }
+    match count {
+        1 => out.copy_from_slice(terms[0]),
+        2 => add::<L, 2>(&terms, out),
+        3 => add::<L, 3>(&terms, out),
+        4 => add::<L, 4>(&terms, out),
+        5 => add::<L, 5>(&terms, out),
+        _ => add::<L, 6>(&terms, out),
     }
 }
 
