@@ -190,6 +190,12 @@ impl Geometry {
     fn pw(&self) -> usize {
         self.wp + 2 * self.r
     }
+    /// Length of a vertical-sum row and of the area sum's scratch rows: the
+    /// `wp` columns, a of edge padding on either side, and one more block
+    /// for the area sum's whole-block passes ([`area_sum_row`]).
+    fn area_row(&self) -> usize {
+        self.wp + 2 * self.a + BLOCK
+    }
     fn clamp_row(&self, y: isize) -> usize {
         y.clamp(0, self.h as isize - 1) as usize
     }
@@ -244,13 +250,17 @@ fn disp_block_r<S: Sample, L: Lane, const R: usize>(rows: &[&[S]], x0: usize) ->
 /// The horizontal half of the separable area sum: `out[x] = Σ_{j ≤ 2a} v[x + j]`.
 /// Narrow windows are summed directly, one register block at a time; wide
 /// ones (2a + 1 ≥ 9, the default a = 7) from power-of-two partial sums in
-/// `scratch` (log₂ passes instead of 2a), added in whole-row passes. `v` is
-/// `out.len() + 2a` long.
+/// `scratch` (log₂ passes instead of 2a), added in whole-row passes. `v`
+/// holds `out.len() + 2a` values and is, like every `scratch` row, BLOCK
+/// longer ([`Geometry::area_row`]): the passes run in whole blocks to the
+/// end, through values past the row that no output uses.
 #[inline(always)]
 fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L]) {
     let window = 2 * a + 1;
+    let (n, len) = (out.len(), out.len() + 2 * a);
+    debug_assert_eq!(v.len(), len + BLOCK);
     if window < 9 {
-        for x0 in (0..out.len()).step_by(BLOCK) {
+        for x0 in (0..n).step_by(BLOCK) {
             let mut acc: [L; BLOCK] = *block(v, x0);
             for j in 1..window {
                 let t: &[L; BLOCK] = block(v, x0 + j);
@@ -262,27 +272,21 @@ fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L
         }
         return;
     }
-    // scratch[j][x] = Σ_{i < 2^(j+1)} v[x + i], for x + 2^(j+1) ≤ v.len(),
-    // computed over whole blocks (the rows are long enough for the last one).
+    // scratch[j][x] = Σ_{i < 2^(j+1)} v[x + i], for x + 2^(j+1) ≤ len, in
+    // whole blocks: the last one reads and writes into the rows' extra BLOCK.
     let levels = window.ilog2() as usize;
-    let (n, len) = (out.len(), v.len());
-    debug_assert_eq!(len, n + 2 * a);
     for j in 0..levels {
         let half = 1 << j;
         let (done, rest) = scratch.split_at_mut(j);
         let prev: &[L] = if j == 0 { v } else { &done[j - 1] };
         let cur = &mut rest[0];
         let valid = len + 1 - 2 * half;
-        let whole = valid / BLOCK * BLOCK;
-        for x0 in (0..whole).step_by(BLOCK) {
+        for x0 in (0..valid).step_by(BLOCK) {
             let (p, q): (&[L; BLOCK], &[L; BLOCK]) = (block(prev, x0), block(prev, x0 + half));
             let c: &mut [L; BLOCK] = block_mut(cur, x0);
             for i in 0..BLOCK {
                 c[i] = p[i].wadd(q[i]);
             }
-        }
-        for x in whole..valid {
-            cur[x] = prev[x].wadd(prev[x + half]);
         }
     }
     // The window's binary digits, added in one pass (a window below 64 has
@@ -339,7 +343,8 @@ struct Band<L: Lane, P: Pix> {
     /// Per batch slot: a ring of the 2a+1 D rows around the current row.
     ring: Vec<Vec<L>>,
     /// Per batch slot: the running vertical area sum of the current row,
-    /// stored from offset a, with a columns of edge padding on either side.
+    /// stored from offset a, with a columns of edge padding on either side
+    /// (and a block more, [`Geometry::area_row`]).
     vsum: Vec<Vec<L>>,
     /// Per batch slot, the IQM of the current row (`wp` wide).
     iqm: Vec<L>,
@@ -362,7 +367,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
     /// would be a copy-on-write fault that flushes the TLB of every core (a
     /// quarter of the time of a whole `allfocus stack` run).
     fn new(g: Geometry, y0: usize, y1: usize) -> Self {
-        let (n, ring, row) = ((y1 - y0) * g.wp, (2 * g.a + 1) * g.wp, g.wp + 2 * g.a);
+        let (n, ring, row) = ((y1 - y0) * g.wp, (2 * g.a + 1) * g.wp, g.area_row());
         Band {
             y0,
             y1,
@@ -391,7 +396,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
         let (n, ring, row) = (
             (self.y1 - self.y0) * g.wp,
             (2 * g.a + 1) * g.wp,
-            g.wp + 2 * g.a,
+            g.area_row(),
         );
         let zero = L::default();
         self.best.resize(n, zero);
@@ -611,7 +616,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
         };
         for (s, slot) in slots.iter().enumerate() {
             batch.rows[s] = if L::KERNEL_SUMS_AREA {
-                &self.vsum[s]
+                &self.vsum[s][..wp + 2 * g.a]
             } else {
                 &self.iqm[s * wp..(s + 1) * wp]
             };
