@@ -444,20 +444,9 @@ impl FrameSource {
     /// other jobs (the decodes among them) while it waits, rather than block.
     fn take_decoded(&mut self) -> Result<Frame> {
         while self.ready[0].is_none() {
-            let (i, frame) = if rayon::current_thread_index().is_some() {
-                match self.decoded_rx.try_recv() {
-                    Ok(done) => done,
-                    Err(_) => {
-                        if rayon::yield_now() != Some(rayon::Yield::Executed) {
-                            std::thread::yield_now();
-                        }
-                        continue;
-                    }
-                }
-            } else {
-                // The sender lives in `self`: the channel cannot disconnect.
-                self.decoded_rx.recv().expect("FrameSource holds a sender")
-            };
+            // The sender lives in `self`: the channel cannot disconnect.
+            let (i, frame) = crate::pool::recv_helping_pool(&self.decoded_rx)
+                .expect("FrameSource holds a sender");
             self.ready[i - self.next] = Some(frame);
         }
         self.ready.pop_front().flatten().expect("checked above")

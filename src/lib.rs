@@ -32,6 +32,7 @@ pub mod gpu;
 pub mod hand;
 pub mod io;
 pub mod locate;
+mod pool;
 pub mod sim;
 pub mod stack;
 pub mod vision;

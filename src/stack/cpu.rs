@@ -24,9 +24,9 @@
 
 use std::any::Any;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::{Arc, Mutex, MutexGuard};
 
+use crossbeam_channel::{Receiver, Sender};
 use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
@@ -367,7 +367,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
     /// would be a copy-on-write fault that flushes the TLB of every core (a
     /// quarter of the time of a whole `allfocus stack` run).
     fn new(g: Geometry, y0: usize, y1: usize) -> Self {
-        let (n, ring, row) = ((y1 - y0) * g.wp, (2 * g.a + 1) * g.wp, g.area_row());
+        let (n, ring, row) = Self::lens(g, y1 - y0);
         Band {
             y0,
             y1,
@@ -388,16 +388,18 @@ impl<L: Lane, P: Pix> Band<L, P> {
         }
     }
 
+    /// Lengths of a band of `rows` rows: its state, one slot's D ring, and a
+    /// vertical-sum or scratch row.
+    fn lens(g: Geometry, rows: usize) -> (usize, usize, usize) {
+        (rows * g.wp, (2 * g.a + 1) * g.wp, g.area_row())
+    }
+
     /// Writes the initial state and scratch rows, unless done before.
     fn ensure_state(&mut self, g: Geometry) {
         if !self.best.is_empty() {
             return;
         }
-        let (n, ring, row) = (
-            (self.y1 - self.y0) * g.wp,
-            (2 * g.a + 1) * g.wp,
-            g.area_row(),
-        );
+        let (n, ring, row) = Self::lens(g, self.y1 - self.y0);
         let zero = L::default();
         self.best.resize(n, zero);
         self.plane.resize(n, L::UNKNOWN);
@@ -809,7 +811,7 @@ struct Engine<L: Lane, S: Sample, P: Pix> {
     /// The batch handed to the job in flight, if it still runs.
     handoff: Arc<Mutex<Handoff<S>>>,
     /// A job hands back finished batches and, when it ends, the bands.
-    done_tx: SyncSender<Done<L, S, P>>,
+    done_tx: Sender<Done<L, S, P>>,
     done_rx: Receiver<Done<L, S, P>>,
 }
 
@@ -880,7 +882,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         };
         // One job at a time, which sends at most one `Taken` the caller has
         // not received yet and then `Ended`: a send never blocks.
-        let (done_tx, done_rx) = sync_channel(2);
+        let (done_tx, done_rx) = crossbeam_channel::bounded(2);
         Engine {
             g,
             measure: c.measure,
@@ -1040,24 +1042,11 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         self.ended(done)
     }
 
-    /// The job's next message. On a pool thread (the caller is itself in a
-    /// rayon job), a blocking wait could hold the thread the job needs (a
-    /// pool of one): run the pool's work meanwhile, the job's included.
+    /// The job's next message; on a pool thread it helps the pool meanwhile
+    /// ([`crate::pool::recv_helping_pool`]).
     fn recv(&self) -> Done<L, S, P> {
-        if rayon::current_thread_index().is_none() {
-            return self
-                .done_rx
-                .recv()
-                .expect("the engine holds a sender, and a job always sends");
-        }
-        loop {
-            if let Ok(done) = self.done_rx.try_recv() {
-                return done;
-            }
-            if rayon::yield_now() != Some(rayon::Yield::Executed) {
-                std::thread::yield_now();
-            }
-        }
+        crate::pool::recv_helping_pool(&self.done_rx)
+            .expect("the engine holds a sender, and a job always sends")
     }
 
     /// Takes back what an ended job returns; its panic, if it had one.
