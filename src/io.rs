@@ -40,7 +40,7 @@ use std::fs::{self, File};
 use std::io::{BufReader, BufWriter, Cursor, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{self, AtomicBool};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use crossbeam_channel::{Receiver, Sender};
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -50,7 +50,7 @@ use tiff::encoder::{colortype, TiffEncoder};
 use tiff::{ColorType as TiffColor, TiffError};
 
 use crate::error::{Error, Result};
-use crate::frame::{Frame, FrameView, PixelSlice};
+use crate::frame::{Frame, FrameView, PixelSlice, Pixels};
 
 mod png_fast;
 
@@ -123,14 +123,56 @@ fn file_is_tiff(path: &Path) -> Result<bool> {
 
 /// Reads one image file into a frame (the first page of a TIFF).
 pub fn read_image(path: impl AsRef<Path>) -> Result<Frame> {
-    let path = path.as_ref();
-    let bytes = fs::read(path).map_err(|e| Error::io(path, e))?;
-    decode_bytes(path, bytes, false)
+    read_frame(path.as_ref(), Vec::new(), false)
+}
+
+/// Buffers a decoding thread keeps from one file to the next (the file's
+/// bytes, the PNG decoder's), so that a stack's frames reuse their pages.
+#[derive(Default)]
+struct Scratch {
+    file: Vec<u8>,
+    png: png_fast::Scratch,
+}
+
+/// A thread keeps no buffer larger than this between files.
+const MAX_KEPT_SCRATCH: usize = 64 << 20;
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// Reads and decodes `path` with this thread's [`Scratch`]; `reuse` may
+/// become the frame's pixels (see [`png_fast::decode_with`]).
+fn read_frame(path: &Path, reuse: Vec<u8>, single_page: bool) -> Result<Frame> {
+    // Taken out rather than borrowed: a decoder that ran other pool jobs
+    // (one of them a decode) would find the cell borrowed.
+    let mut scratch = SCRATCH.with_borrow_mut(std::mem::take);
+    let frame = (|| {
+        let bytes = &mut scratch.file;
+        bytes.clear();
+        let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let size = file.metadata().map(|m| m.len()).unwrap_or(0);
+        bytes.reserve(usize::try_from(size).unwrap_or(0).saturating_add(1));
+        file.read_to_end(bytes).map_err(|e| Error::io(path, e))?;
+        decode_bytes(path, &scratch.file, &mut scratch.png, reuse, single_page)
+    })();
+    if scratch.file.capacity() > MAX_KEPT_SCRATCH {
+        scratch.file = Vec::new();
+    }
+    scratch.png.trim(MAX_KEPT_SCRATCH);
+    SCRATCH.with_borrow_mut(|s| *s = scratch);
+    frame
 }
 
 /// Decodes a file's bytes; `single_page` rejects a TIFF with more pages.
-fn decode_bytes(path: &Path, bytes: Vec<u8>, single_page: bool) -> Result<Frame> {
-    if is_tiff(&bytes) {
+fn decode_bytes(
+    path: &Path,
+    bytes: &[u8],
+    png: &mut png_fast::Scratch,
+    reuse: Vec<u8>,
+    single_page: bool,
+) -> Result<Frame> {
+    if is_tiff(bytes) {
         let mut dec = TiffDecoder::new(Cursor::new(bytes)).map_err(|e| tiff_error(path, e))?;
         let frame = tiff_page(path, &mut dec)?;
         if single_page && dec.more_images() {
@@ -141,7 +183,7 @@ fn decode_bytes(path: &Path, bytes: Vec<u8>, single_page: bool) -> Result<Frame>
         }
         return Ok(frame);
     }
-    if let Some(frame) = png_fast::decode(&bytes) {
+    if let Some(frame) = png_fast::decode_with(bytes, png, reuse) {
         return Ok(frame);
     }
     let reader = image::ImageReader::new(Cursor::new(bytes))
@@ -327,6 +369,8 @@ pub struct FrameSource {
     /// Set after an error and on drop: decodes not started yet are skipped.
     cancelled: Arc<AtomicBool>,
     failed: bool,
+    /// Pixel buffers of frames handed back ([`FrameSource::recycle`]).
+    spare: Arc<Mutex<Vec<Vec<u8>>>>,
 }
 
 impl FrameSource {
@@ -372,6 +416,7 @@ impl FrameSource {
             decoded_rx,
             cancelled: Arc::new(AtomicBool::new(false)),
             failed: false,
+            spare: Arc::default(),
         }
     }
 
@@ -412,26 +457,36 @@ impl FrameSource {
         }
     }
 
+    /// Hands back a frame the caller is done with: the next frames decode
+    /// into its pixel buffer (8-bit frames), rather than into fresh pages.
+    pub fn recycle(&self, frame: Frame) {
+        if let Pixels::Gray8(v) | Pixels::Rgb8(v) = frame.into_pixels() {
+            let mut spare = lock(&self.spare);
+            if spare.len() < self.window {
+                spare.push(v);
+            }
+        }
+    }
+
     /// Starts decoding files until `window` frames are in flight or ready.
     fn issue(&mut self) {
         while self.issued < self.len && self.issued < self.next + self.window {
             let (i, path) = (self.issued, self.inputs[self.issued].clone());
             let (tx, cancelled) = (self.decoded_tx.clone(), Arc::clone(&self.cancelled));
+            let spare = Arc::clone(&self.spare);
             // FIFO: from a pool thread too, the frames decode in order.
             rayon::spawn_fifo(move || {
                 if cancelled.load(atomic::Ordering::Relaxed) {
                     return; // after an error, or the source is gone
                 }
-                let frame = std::panic::catch_unwind(|| {
-                    let bytes = fs::read(&path).map_err(|e| Error::io(&path, e))?;
-                    decode_bytes(&path, bytes, true)
-                })
-                .unwrap_or_else(|_| {
-                    Err(Error::Decode {
-                        path: path.clone(),
-                        message: "the decoder failed (panicked) on this file".into(),
-                    })
-                });
+                let reuse = lock(&spare).pop().unwrap_or_default();
+                let frame = std::panic::catch_unwind(|| read_frame(&path, reuse, true))
+                    .unwrap_or_else(|_| {
+                        Err(Error::Decode {
+                            path: path.clone(),
+                            message: "the decoder failed (panicked) on this file".into(),
+                        })
+                    });
                 // The source may have been dropped: nobody wants the frame.
                 let _ = tx.send((i, frame));
             });
@@ -466,6 +521,11 @@ impl FrameSource {
         };
         tiff_page(path, dec)
     }
+}
+
+/// The spare buffers; a decode that panicked left the list consistent.
+fn lock(spare: &Mutex<Vec<Vec<u8>>>) -> MutexGuard<'_, Vec<Vec<u8>>> {
+    spare.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl Drop for FrameSource {
@@ -534,11 +594,14 @@ pub fn read_tiff_f32(path: impl AsRef<Path>) -> Result<(u32, u32, Vec<f32>)> {
 // ---------------------------------------------------------------- writing
 
 /// A file written under `NAME.tmp`, waiting to be renamed to `NAME` by
-/// [`Staged::commit`]. Dropped without a commit, it removes its temp file.
+/// [`Staged::commit`] (or [`commit_staged`]). Dropped without a commit, it
+/// removes its temp file.
 #[derive(Debug)]
 pub struct Staged {
     tmp: PathBuf,
     dest: PathBuf,
+    /// The written file until it is synced.
+    unsynced: Option<File>,
     committed: bool,
 }
 
@@ -548,12 +611,51 @@ impl Staged {
         &self.dest
     }
 
-    /// Renames the temp file into place.
+    /// Waits until the file's content is on the disk (once).
+    pub fn sync(&mut self) -> Result<()> {
+        if let Some(file) = self.unsynced.take() {
+            file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
+        }
+        Ok(())
+    }
+
+    /// Syncs the temp file and renames it into place.
     pub fn commit(mut self) -> Result<PathBuf> {
+        self.sync()?;
         fs::rename(&self.tmp, &self.dest).map_err(|e| Error::io(&self.dest, e))?;
         self.committed = true;
         Ok(self.dest.clone())
     }
+}
+
+/// Commits every staged file: syncs each (unless `sync` is false), then
+/// renames them all into place. If a sync or a rename fails, the files
+/// already renamed are removed and the rest are dropped (their temps removed).
+///
+/// Without the sync a renamed file is still whole for any reader, and after
+/// the process is killed, but an operating-system crash soon after may leave
+/// it empty: what most tools that write files accept. With it, each file
+/// costs a journal commit (0.3–1 ms here, one after the other however they
+/// are issued).
+pub fn commit_staged(mut staged: Vec<Staged>, sync: bool) -> Result<Vec<PathBuf>> {
+    if sync {
+        staged.iter_mut().try_for_each(Staged::sync)?;
+    } else {
+        staged.iter_mut().for_each(|s| s.unsynced = None);
+    }
+    let mut done = Vec::with_capacity(staged.len());
+    for s in staged {
+        match s.commit() {
+            Ok(p) => done.push(p),
+            Err(e) => {
+                for p in &done {
+                    let _ = fs::remove_file(p);
+                }
+                return Err(e);
+            }
+        }
+    }
+    Ok(done)
 }
 
 impl Drop for Staged {
@@ -571,8 +673,8 @@ pub fn tmp_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
-/// Writes `NAME.tmp` with `write` and syncs it; on any error the temp file is
-/// removed. Commit the result to rename it to `NAME`.
+/// Writes `NAME.tmp` with `write`; on any error the temp file is removed.
+/// Commit the result to sync it and rename it to `NAME`.
 pub fn stage(
     path: impl AsRef<Path>,
     write: impl FnOnce(&mut BufWriter<File>) -> Result<()>,
@@ -580,9 +682,10 @@ pub fn stage(
     let dest = path.as_ref().to_path_buf();
     let tmp = tmp_path(&dest);
     let file = File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let staged = Staged {
+    let mut staged = Staged {
         tmp,
         dest,
+        unsynced: None,
         committed: false,
     };
     let mut out = BufWriter::new(file);
@@ -590,7 +693,7 @@ pub fn stage(
     let file = out
         .into_inner()
         .map_err(|e| Error::io(&staged.tmp, e.into_error()))?;
-    file.sync_all().map_err(|e| Error::io(&staged.tmp, e))?;
+    staged.unsynced = Some(file);
     Ok(staged)
 }
 
@@ -1052,6 +1155,72 @@ mod tests {
         let err = source.next().unwrap().err().unwrap();
         assert!(matches!(err, Error::Decode { .. }), "{err}");
         assert!(source.next().is_none());
+    }
+
+    #[test]
+    fn recycled_buffers_and_kept_scratch_give_the_same_frames() {
+        // Sizes and formats that change from frame to frame, so that every
+        // reused buffer (the file's bytes, the inflated rows, a recycled
+        // frame) is at times longer and at times shorter than needed.
+        let dir = tempfile::tempdir().unwrap();
+        let frames = [
+            pattern8(64, 48, 1),
+            pattern_rgb(9, 7, 2),
+            pattern16(33, 5, 3),
+            pattern8(3, 2, 4),
+            pattern_rgb(64, 48, 5),
+            pattern8(65, 49, 6),
+        ];
+        let mut paths = Vec::new();
+        for (i, f) in frames.iter().enumerate() {
+            let p = dir.path().join(format!("{i}.png"));
+            write_png(&p, f).unwrap();
+            paths.push(p);
+        }
+        for window in [1, 2, 8] {
+            let mut source = FrameSource::open(&paths).unwrap().with_window(window);
+            for f in &frames {
+                let got = source.next().unwrap().unwrap();
+                assert_eq!(&got, f);
+                source.recycle(got);
+            }
+            assert!(source.next().is_none());
+        }
+        // One thread, one scratch, every size in turn.
+        for p in paths.iter().chain(paths.iter().rev()) {
+            let i: usize = p.file_stem().unwrap().to_str().unwrap().parse().unwrap();
+            assert_eq!(read_image(p).unwrap(), frames[i]);
+        }
+    }
+
+    #[test]
+    fn staged_files_commit_with_and_without_a_sync() {
+        let dir = tempfile::tempdir().unwrap();
+        for sync in [false, true] {
+            let names = ["a.bin", "b.bin", "c.bin"];
+            let staged = names
+                .iter()
+                .map(|n| stage_bytes(dir.path().join(n), n.as_bytes()).unwrap())
+                .collect();
+            let done = commit_staged(staged, sync).unwrap();
+            assert_eq!(done.len(), 3);
+            for n in names {
+                assert_eq!(fs::read(dir.path().join(n)).unwrap(), n.as_bytes());
+                assert!(!tmp_path(&dir.path().join(n)).exists());
+            }
+        }
+        // A rename that fails (the destination is a non-empty directory)
+        // takes back the files renamed before it and leaves no temp behind.
+        fs::create_dir(dir.path().join("z.bin")).unwrap();
+        fs::write(dir.path().join("z.bin/keep"), b"x").unwrap();
+        let staged = ["y.bin", "z.bin"]
+            .iter()
+            .map(|n| stage_bytes(dir.path().join(n), b"new").unwrap())
+            .collect();
+        assert!(commit_staged(staged, false).is_err());
+        assert!(!dir.path().join("y.bin").exists());
+        assert!(!tmp_path(&dir.path().join("y.bin")).exists());
+        assert!(!tmp_path(&dir.path().join("z.bin")).exists());
     }
 
     #[test]

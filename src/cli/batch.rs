@@ -118,6 +118,7 @@ pub fn run(args: BatchArgs) -> Result<()> {
             stacker: Some(&make),
             backend_reason: Some(&engine.reason),
             serial_encode: true,
+            sync: true,
         },
     };
     let rows = run_stacks(&stacks, &ctx, jobs, &stop);

@@ -108,8 +108,11 @@ pub struct Timings {
     pub setup_s: f64,
     /// Waiting for decoded frames (they are decoded ahead, on the pool).
     pub decode_s: f64,
+    /// Pushing the frames and finishing the sweep.
     pub compute_s: f64,
+    /// Encoding and writing the outputs (not yet synced).
     pub encode_s: f64,
+    /// From the start to the outputs written; their sync and rename follow.
     pub total_s: f64,
 }
 
@@ -139,6 +142,9 @@ pub struct Stacked {
     pub summary: Summary,
     /// The output files, in the output directory.
     pub files: Vec<PathBuf>,
+    /// The stacker and the frame source, kept so that the caller decides
+    /// when their memory goes back (see [`run`]).
+    _engine: (Stacker, FrameSource),
 }
 
 pub fn run(args: StackArgs) -> Result<()> {
@@ -182,6 +188,10 @@ pub fn run(args: StackArgs) -> Result<()> {
     for f in &done.files {
         say!("wrote {}", f.display());
     }
+    // The process ends next: its buffers go back with the address space,
+    // faster than one by one (each free of a touched buffer interrupts every
+    // core to flush its TLB: 1 ms at 512²).
+    std::mem::forget(done);
     Ok(())
 }
 
@@ -253,6 +263,10 @@ pub struct Pipeline<'a> {
     /// than in parallel on the rayon pool, so that waiting for the disk
     /// (each file is synced) blocks that thread and not a core's worker.
     pub serial_encode: bool,
+    /// Syncs the outputs to the disk before they are renamed into place
+    /// ([`io::commit_staged`]): `batch` does, since `--resume` trusts
+    /// completed outputs; a single `stack`, like other image tools, does not.
+    pub sync: bool,
 }
 
 /// Stacks `inputs` and writes every output into `out`.
@@ -298,17 +312,18 @@ pub fn stack_to_dir_with(
     let mut decode = Duration::ZERO;
     let mut compute = Duration::ZERO;
     let mut progress = pipeline.progress.then(|| Progress::new(n, "stacking"));
-    let mut next_frame = |label: &str, decode: &mut Duration| -> Result<Frame> {
-        let t = Instant::now();
-        let frame = match source.next() {
-            Some(f) => f.map_err(|e| frame_error(e, label))?,
-            None => bail!("{label}: frame missing from the input"),
+    let next_frame =
+        |source: &mut FrameSource, label: &str, decode: &mut Duration| -> Result<Frame> {
+            let t = Instant::now();
+            let frame = match source.next() {
+                Some(f) => f.map_err(|e| frame_error(e, label))?,
+                None => bail!("{label}: frame missing from the input"),
+            };
+            *decode += t.elapsed();
+            Ok(frame)
         };
-        *decode += t.elapsed();
-        Ok(frame)
-    };
 
-    let first = next_frame(&labels[0], &mut decode)?;
+    let first = next_frame(&mut source, &labels[0], &mut decode)?;
     let t = Instant::now();
     let config = StackConfig::new(first.width(), first.height(), first.format(), n)
         .with_swing(swing_um)
@@ -337,15 +352,16 @@ pub fn stack_to_dir_with(
     stacker
         .push(&first, plane_of(0))
         .map_err(|e| frame_error(e, &labels[0]))?;
-    drop(first);
+    source.recycle(first);
     compute += t.elapsed();
     progress.iter_mut().for_each(Progress::inc);
     for (i, label) in labels.iter().enumerate().skip(1) {
-        let frame = next_frame(label, &mut decode)?;
+        let frame = next_frame(&mut source, label, &mut decode)?;
         let t = Instant::now();
         stacker
             .push(&frame, plane_of(i))
             .map_err(|e| frame_error(e, label))?;
+        source.recycle(frame);
         compute += t.elapsed();
         progress.iter_mut().for_each(Progress::inc);
     }
@@ -395,7 +411,7 @@ pub fn stack_to_dir_with(
                 .collect(),
         };
         staged.push(stage_json(&out.join(SUMMARY_JSON), &summary)?);
-        let files = commit_all(staged)?;
+        let files = io::commit_staged(staged, pipeline.sync)?;
         Ok::<_, Error>((summary, files))
     })();
     match written {
@@ -403,6 +419,7 @@ pub fn stack_to_dir_with(
             result,
             summary,
             files,
+            _engine: (stacker, source),
         }),
         Err(e) => {
             if created {
@@ -453,20 +470,7 @@ fn stage_json(path: &Path, value: &impl Serialize) -> allfocus::Result<Staged> {
     io::stage_bytes(path, &bytes)
 }
 
-/// Renames every staged file into place; if one rename fails, the files
-/// already renamed are removed and the rest are dropped (their temps removed).
+/// Syncs every staged file and renames it into place ([`io::commit_staged`]).
 pub fn commit_all(staged: Vec<Staged>) -> allfocus::Result<Vec<PathBuf>> {
-    let mut done = Vec::with_capacity(staged.len());
-    for s in staged {
-        match s.commit() {
-            Ok(p) => done.push(p),
-            Err(e) => {
-                for p in &done {
-                    let _ = fs::remove_file(p);
-                }
-                return Err(e);
-            }
-        }
-    }
-    Ok(done)
+    io::commit_staged(staged, true)
 }

@@ -33,13 +33,35 @@ const SIGNATURE: &[u8; 8] = b"\x89PNG\r\n\x1a\n";
 /// Larger images go to `image`, which applies its own allocation limits.
 const MAX_RAW_BYTES: usize = 512 << 20;
 
-/// The frame of a PNG this path handles, or `None` to leave the file to `image`.
-pub(super) fn decode(bytes: &[u8]) -> Option<Frame> {
+/// What a decoding thread keeps from one frame to the next: the inflated
+/// rows and libdeflate's decompressor. A fresh 257 KiB buffer a frame (512²
+/// grey) cost its zeroing and 64 page faults, a tenth of the decode.
+#[derive(Default)]
+pub(super) struct Scratch {
+    raw: Vec<u8>,
+    inflater: Option<libdeflater::Decompressor>,
+}
+
+impl Scratch {
+    /// Frees a buffer above `max` bytes rather than keep it for the next frame.
+    pub(super) fn trim(&mut self, max: usize) {
+        if self.raw.capacity() > max {
+            self.raw = Vec::new();
+        }
+    }
+}
+
+/// The frame of a PNG this path handles, or `None` to leave the file to
+/// `image`. `reuse` becomes the pixels of an 8-bit frame (its contents are
+/// overwritten), so a caller that recycles frames takes no fresh pages.
+pub(super) fn decode_with(bytes: &[u8], scratch: &mut Scratch, reuse: Vec<u8>) -> Option<Frame> {
     let png = Parsed::new(bytes)?;
-    let raw = png.inflate()?;
+    png.inflate(scratch)?;
     let row_bytes = png.width * png.bpp;
-    let mut out = vec![0u8; row_bytes * png.height];
-    unfilter(&raw, &mut out, row_bytes, png.bpp)?;
+    let mut out = reuse;
+    // Every byte is written by `unfilter`: the old contents do not matter.
+    out.resize(row_bytes * png.height, 0);
+    unfilter(&scratch.raw, &mut out, row_bytes, png.bpp)?;
     let (w, h) = (png.width as u32, png.height as u32);
     let big_endian = |b: &[u8]| -> Vec<u16> {
         b.chunks_exact(2)
@@ -53,6 +75,12 @@ pub(super) fn decode(bytes: &[u8]) -> Option<Frame> {
         (Color::Rgb, _) => Frame::gray16(w, h, super::rgb16_to_gray(&big_endian(&out), 3)),
     }
     .ok()
+}
+
+/// [`decode_with`] on fresh buffers.
+#[cfg(test)]
+fn decode(bytes: &[u8]) -> Option<Frame> {
+    decode_with(bytes, &mut Scratch::default(), Vec::new())
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -159,9 +187,9 @@ impl<'a> Parsed<'a> {
         })
     }
 
-    /// The filtered rows, each led by its filter type byte: exactly
-    /// `height × (1 + width × bpp)` bytes, or `None`.
-    fn inflate(&self) -> Option<Vec<u8>> {
+    /// Inflates the filtered rows, each led by its filter type byte, into
+    /// `scratch.raw`: exactly `height × (1 + width × bpp)` bytes, or `None`.
+    fn inflate(&self, scratch: &mut Scratch) -> Option<()> {
         let joined;
         let stream = match self.idat.as_slice() {
             [one] => one,
@@ -170,11 +198,15 @@ impl<'a> Parsed<'a> {
                 &joined[..]
             }
         };
-        let mut raw = vec![0u8; self.height * (1 + self.width * self.bpp)];
-        let filled = libdeflater::Decompressor::new()
-            .zlib_decompress(stream, &mut raw)
+        let raw = &mut scratch.raw;
+        // libdeflate writes every byte it reports; the rest is checked below.
+        raw.resize(self.height * (1 + self.width * self.bpp), 0);
+        let filled = scratch
+            .inflater
+            .get_or_insert_with(libdeflater::Decompressor::new)
+            .zlib_decompress(stream, raw)
             .ok()?;
-        (filled == raw.len()).then_some(raw)
+        (filled == raw.len()).then_some(())
     }
 }
 

@@ -1127,13 +1127,24 @@ struct OutputsMut<'a, P> {
 }
 
 impl<P: Pix> Outputs<P> {
+    /// Sizes every output for `n` pixels. A new buffer comes zeroed from the
+    /// allocator (fresh pages, not yet touched): the bands' finalisation
+    /// then takes its page faults in parallel, rather than this thread
+    /// zeroing 16 bytes a pixel alone (1 ms at 512²).
     fn resize(&mut self, n: usize) {
-        self.index.resize(n, 0);
-        self.height.resize(n, 0);
-        self.peak.resize(n, 0);
-        self.depth.resize(n, 0.0);
-        self.confidence.resize(n, 0.0);
-        self.aif.resize(n, P::default());
+        fn size<T: Clone>(v: &mut Vec<T>, n: usize, zero: T) {
+            if v.capacity() < n {
+                *v = vec![zero; n];
+            } else {
+                v.resize(n, zero);
+            }
+        }
+        size(&mut self.index, n, 0);
+        size(&mut self.height, n, 0);
+        size(&mut self.peak, n, 0);
+        size(&mut self.depth, n, 0.0);
+        size(&mut self.confidence, n, 0.0);
+        size(&mut self.aif, n, P::default());
     }
     fn split(&mut self) -> OutputsMut<'_, P> {
         OutputsMut {
