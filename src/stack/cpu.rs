@@ -23,6 +23,8 @@
 #![allow(clippy::needless_range_loop)]
 
 use std::any::Any;
+#[cfg(test)]
+use std::cell::Cell;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::{Arc, Mutex, MutexGuard};
 
@@ -40,9 +42,27 @@ use crate::error::Result;
 use crate::focus::{measure_map, FocusMeasure, FocusParams};
 use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 
-/// Frames processed together; the engine holds two batches of frames (one
-/// being filled, one being processed), which bounds its frame memory.
+/// Frames processed together at most; the engine holds two batches of
+/// frames (one being filled, one being processed), which bounds its frame
+/// memory.
 pub const BATCH: usize = 8;
+
+/// The bytes the two batches' frame copies may take: large frames come in
+/// smaller batches (at least one frame each). 2048² grey keeps whole
+/// batches; a 3-megapixel RGB frame (16 MB copied: luma and packed pixels)
+/// comes two at a time, 63 rather than 250 MB.
+const BATCHES_BYTES: usize = 72 << 20;
+
+/// Frames per batch for copies of `slot_bytes` each.
+fn frames_per_batch(slot_bytes: usize) -> usize {
+    #[cfg(test)]
+    let budget = tests::BATCHES_BYTES_SET
+        .with(Cell::get)
+        .unwrap_or(BATCHES_BYTES);
+    #[cfg(not(test))]
+    let budget = BATCHES_BYTES;
+    (budget / 2 / slot_bytes.max(1)).clamp(1, BATCH)
+}
 
 /// An accumulator lane: u16 or u32.
 trait Lane: Widen + bytemuck::Pod + Default + Send + Sync + PartialEq + PartialOrd {
@@ -869,8 +889,15 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
         } else {
             0
         };
+        let map = if c.measure == FocusMeasure::Iqm {
+            0
+        } else {
+            g.w * g.h
+        };
+        let slot_bytes = g.pw() * g.h * std::mem::size_of::<S>() + (rgb + map) * 4;
+        let per_batch = frames_per_batch(slot_bytes);
         let batch = || {
-            (0..BATCH)
+            (0..per_batch)
                 .map(|_| Slot {
                     plane: 0,
                     nb: Neighbour::None,
@@ -944,7 +971,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                 });
         }
         self.filled += 1;
-        if self.filled == BATCH {
+        if self.filled == self.slots.len() {
             self.flush();
         }
     }
@@ -1520,12 +1547,15 @@ mod tests {
     use std::cell::Cell;
     use std::panic::{catch_unwind, AssertUnwindSafe};
 
-    use crate::frame::{Frame, PixelFormat};
+    use super::{frames_per_batch, BATCH, BLOCK};
+    use crate::frame::{Frame, PixelFormat, Pixels};
     use crate::stack::{reference::stack_reference, Backend, StackConfig, Stacker};
 
     thread_local! {
         /// Batches this thread handed to a running job.
         pub(super) static HANDOFFS: Cell<usize> = const { Cell::new(0) };
+        /// Replaces [`super::BATCHES_BYTES`] for engines made on this thread.
+        pub(super) static BATCHES_BYTES_SET: Cell<Option<usize>> = const { Cell::new(None) };
         /// Jobs' batches on this thread until an injected panic; `None`: none.
         static FAULT_IN: Cell<Option<usize>> = const { Cell::new(None) };
     }
@@ -1599,6 +1629,54 @@ mod tests {
             assert_eq!(got.depth_um, want.depth_um, "a = {a}");
             assert_eq!(got.confidence, want.confidence, "a = {a}");
         }
+    }
+
+    #[test]
+    fn batches_cut_to_the_memory_budget_give_the_reference() {
+        let (w, h, n) = (37u32, 19u32, 13usize);
+        let gray = noise(w, h, n);
+        let rgb: Vec<Frame> = gray
+            .iter()
+            .map(|f| {
+                let Pixels::Gray8(v) = f.pixels() else {
+                    unreachable!()
+                };
+                let px = v.iter().flat_map(|&g| [g, g.wrapping_mul(3), !g]).collect();
+                Frame::rgb8(w, h, px).unwrap()
+            })
+            .collect();
+        for frames in [&gray, &rgb] {
+            let format = frames[0].format();
+            // One frame's copy: padded samples (r = 1), and packed RGB in
+            // rows of a whole block.
+            let mut slot = (w as usize + 2) * h as usize;
+            if format == PixelFormat::Rgb8 {
+                slot += BLOCK * h as usize * 4;
+            }
+            for per_batch in [1, 2, 3, BATCH] {
+                BATCHES_BYTES_SET.with(|b| b.set(Some(2 * per_batch * slot)));
+                let mut cfg = StackConfig::new(w, h, format, n);
+                cfg.focus.area_radius = 3;
+                let views: Vec<_> = frames.iter().map(|f| f.view()).collect();
+                let want = stack_reference(&cfg, &views).unwrap();
+                let mut s = Stacker::new(cfg, Backend::Cpu).unwrap();
+                for (k, f) in frames.iter().enumerate() {
+                    s.push(f, k).unwrap();
+                }
+                let got = s.finish().unwrap();
+                let tag = format!("{format:?}, {per_batch} frames a batch");
+                assert_eq!(got.index, want.index, "{tag}");
+                assert_eq!(got.aif, want.aif, "{tag}");
+                assert_eq!(got.depth_um, want.depth_um, "{tag}");
+                assert_eq!(got.confidence, want.confidence, "{tag}");
+            }
+        }
+        BATCHES_BYTES_SET.with(|b| b.set(None));
+        assert_eq!(frames_per_batch(1 << 30), 1);
+        assert_eq!(frames_per_batch(1), BATCH);
+        // 2048² grey keeps whole batches; a 3-megapixel RGB frame does not.
+        assert_eq!(frames_per_batch(2050 * 2048), BATCH);
+        assert_eq!(frames_per_batch(2050 * 1536 + 2048 * 1536 * 4), 2);
     }
 
     #[test]
