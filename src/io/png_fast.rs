@@ -18,16 +18,22 @@
 //! The rest is undoing the row filters. With one byte per pixel, the Avg and
 //! Paeth filters are a serial chain: each byte needs the byte to its left
 //! (3–8 cycles a byte). `png` undoes one row at a time, and no other crate
-//! does better (zune-png was 2× slower here). Here four rows are undone
-//! together, each a column behind the one above. The four chains are
-//! independent, so the core runs them side by side: 0.16 against 0.37 ms a
-//! frame. The whole decode is 1.6–1.7× faster. Paeth uses stb_image's
-//! branch-free form of the predictor, as `png` does.
+//! does better (zune-png was 2× slower here). Here rows are undone together,
+//! each a column behind the one above, so that their chains run side by
+//! side: 32 rows in the lanes of AVX2 vectors where the CPU has it
+//! ([`wavefront`]: 0.11 ms a 512² frame for any filter), else four rows at
+//! a time for Avg and Paeth (0.12 ms for Avg, 0.32 ms for Paeth, against
+//! 0.37 for Avg row by row). The whole decode is 1.6–1.7× faster than
+//! `png`'s. Paeth uses stb_image's branch-free form of the predictor, as
+//! `png` does.
 //!
 //! Checks: every chunk's CRC, the zlib stream's Adler-32, and that the stream
 //! holds exactly the image's bytes. The filter types must be 0–4.
 
 use crate::frame::Frame;
+
+#[cfg(target_arch = "x86_64")]
+mod wavefront;
 
 const SIGNATURE: &[u8; 8] = b"\x89PNG\r\n\x1a\n";
 /// Larger images go to `image`, which applies its own allocation limits.
@@ -40,13 +46,17 @@ const MAX_RAW_BYTES: usize = 512 << 20;
 pub(super) struct Scratch {
     raw: Vec<u8>,
     inflater: Option<libdeflater::Decompressor>,
+    /// The wavefront's padded rows.
+    rows: Vec<u8>,
 }
 
 impl Scratch {
     /// Frees a buffer above `max` bytes rather than keep it for the next frame.
     pub(super) fn trim(&mut self, max: usize) {
-        if self.raw.capacity() > max {
-            self.raw = Vec::new();
+        for v in [&mut self.raw, &mut self.rows] {
+            if v.capacity() > max {
+                *v = Vec::new();
+            }
         }
     }
 }
@@ -61,7 +71,13 @@ pub(super) fn decode_with(bytes: &[u8], scratch: &mut Scratch, reuse: Vec<u8>) -
     let mut out = reuse;
     // Every byte is written by `unfilter`: the old contents do not matter.
     out.resize(row_bytes * png.height, 0);
-    unfilter(&scratch.raw, &mut out, row_bytes, png.bpp)?;
+    unfilter(
+        &scratch.raw,
+        &mut out,
+        row_bytes,
+        png.bpp,
+        &mut scratch.rows,
+    )?;
     let (w, h) = (png.width as u32, png.height as u32);
     let big_endian = |b: &[u8]| -> Vec<u16> {
         b.chunks_exact(2)
@@ -199,20 +215,36 @@ impl<'a> Parsed<'a> {
             }
         };
         let raw = &mut scratch.raw;
+        let len = self.height * (1 + self.width * self.bpp);
         // libdeflate writes every byte it reports; the rest is checked below.
-        raw.resize(self.height * (1 + self.width * self.bpp), 0);
+        // The slack after the rows is for the wavefront's loads.
+        raw.resize(len + SLACK, 0);
         let filled = scratch
             .inflater
             .get_or_insert_with(libdeflater::Decompressor::new)
-            .zlib_decompress(stream, raw)
+            .zlib_decompress(stream, &mut raw[..len])
             .ok()?;
-        (filled == raw.len()).then_some(())
+        (filled == len).then_some(())
     }
 }
 
-/// Undoes the row filters of `raw` (rows of `1 + row_bytes`) into `out` (rows
-/// of `row_bytes`); `None` on a filter type above 4.
-fn unfilter(raw: &[u8], out: &mut [u8], row_bytes: usize, bpp: usize) -> Option<()> {
+/// Bytes `raw` holds after its rows, for [`wavefront`]'s loads.
+#[cfg(target_arch = "x86_64")]
+const SLACK: usize = wavefront::SLACK;
+#[cfg(not(target_arch = "x86_64"))]
+const SLACK: usize = 0;
+
+/// Undoes the row filters of `raw` (rows of `1 + row_bytes`, and maybe some
+/// bytes more) into `out` (rows of `row_bytes`); `None` on a filter type
+/// above 4. `tmp` is scratch space. One byte per pixel goes 32 rows at a
+/// time where the CPU has AVX2 ([`wavefront`]), else four at a time.
+fn unfilter(
+    raw: &[u8],
+    out: &mut [u8],
+    row_bytes: usize,
+    bpp: usize,
+    tmp: &mut Vec<u8>,
+) -> Option<()> {
     let rows = out.len() / row_bytes;
     let zeros = vec![0u8; row_bytes];
     let mut y = 0;
@@ -227,6 +259,14 @@ fn unfilter(raw: &[u8], out: &mut [u8], row_bytes: usize, bpp: usize) -> Option<
             let row = &raw[(y + j) * (row_bytes + 1)..][..row_bytes + 1];
             (row[0], &row[1..])
         };
+        #[cfg(target_arch = "x86_64")]
+        if bpp == 1
+            && y + wavefront::ROWS <= rows
+            && wavefront::unfilter(&raw[y * (row_bytes + 1)..], prev, todo, tmp)
+        {
+            y += wavefront::ROWS;
+            continue;
+        }
         if bpp == 1 && y + 4 <= rows {
             let rows4 = [filtered(0), filtered(1), filtered(2), filtered(3)];
             if four_rows(rows4, prev, todo) {
@@ -424,6 +464,78 @@ mod tests {
         out
     }
 
+    /// Rows of random bytes, each led by a filter type from `kinds`, and
+    /// [`SLACK`] bytes more.
+    fn random_rows(w: usize, rows: usize, seed: u64, kinds: &[u8]) -> Vec<u8> {
+        let mut x = seed.wrapping_mul(0x9e3779b97f4a7c15) | 1;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let mut raw = Vec::new();
+        for _ in 0..rows {
+            raw.push(kinds[next() as usize % kinds.len()]);
+            raw.extend((0..w).map(|_| next() as u8));
+        }
+        raw.extend((0..SLACK).map(|_| next() as u8));
+        raw
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn wavefront_of_32_rows_matches_the_spec_for_every_filter_mix() {
+        if !std::is_x86_feature_detected!("avx2") {
+            eprintln!("skip: no AVX2, the wavefront is not used on this CPU");
+            return;
+        }
+        let mut tmp = Vec::new();
+        for w in [1, 2, 3, 15, 16, 17, 31, 32, 33, 47, 100, 257] {
+            for (seed, kinds) in [&[0, 1, 2, 3, 4][..], &[4], &[3], &[1, 2], &[3, 4]]
+                .into_iter()
+                .enumerate()
+            {
+                // Whole groups and a rest; the row above the first group is
+                // zeros, above the next the previous group's last row.
+                for rows in [32, 64, 77] {
+                    let raw = random_rows(w, rows, (w * 131 + seed * 7 + rows) as u64, kinds);
+                    let want = spec_unfilter(&raw[..rows * (w + 1)], w, 1);
+                    let mut got = vec![0u8; rows * w];
+                    unfilter(&raw, &mut got, w, 1, &mut tmp).unwrap();
+                    assert_eq!(got, want, "width {w}, rows {rows}, kinds {kinds:?}");
+                }
+                // The kernel itself, under a row of real data.
+                let raw = random_rows(w, 33, (w + seed) as u64, kinds);
+                let want = spec_unfilter(&raw[..33 * (w + 1)], w, 1);
+                let mut got = vec![0u8; 32 * w];
+                assert!(wavefront::unfilter(
+                    &raw[w + 1..],
+                    &want[..w],
+                    &mut got,
+                    &mut tmp
+                ));
+                assert_eq!(got, want[w..], "width {w}, kinds {kinds:?}");
+            }
+        }
+        // Not taken: a filter type above 4, or too few bytes after the rows.
+        let mut raw = random_rows(9, 32, 1, &[1]);
+        let prev = [0u8; 9];
+        let mut out = vec![0u8; 32 * 9];
+        assert!(!wavefront::unfilter(
+            &raw[..32 * 10 + SLACK - 1],
+            &prev,
+            &mut out,
+            &mut tmp
+        ));
+        raw[5 * 10] = 5;
+        assert!(!wavefront::unfilter(&raw, &prev, &mut out, &mut tmp));
+        assert!(
+            out.iter().all(|&b| b == 0),
+            "nothing written when not taken"
+        );
+    }
+
     #[test]
     fn every_mix_of_serial_filters_in_four_rows() {
         // An Up row first (left to the one-row path), then four rows of
@@ -443,7 +555,7 @@ mod tests {
                     raw.extend((0..w).map(|x| (x as u8).wrapping_mul(37).wrapping_add(y * 91)));
                 }
                 let mut fast = vec![0u8; w * 7];
-                unfilter(&raw, &mut fast, w, 1).unwrap();
+                unfilter(&raw, &mut fast, w, 1, &mut Vec::new()).unwrap();
                 assert_eq!(
                     fast,
                     spec_unfilter(&raw, w, 1),
@@ -464,7 +576,7 @@ mod tests {
                 })
                 .collect();
             let mut fast = vec![0u8; w * 10];
-            unfilter(&raw, &mut fast, w, bpp).unwrap();
+            unfilter(&raw, &mut fast, w, bpp, &mut Vec::new()).unwrap();
             assert_eq!(fast, spec_unfilter(&raw, w, bpp), "bpp {bpp}");
         }
     }
