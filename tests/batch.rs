@@ -275,6 +275,57 @@ fn good_and_bad_stacks_are_each_recorded() {
 }
 
 /// The number of `summary.json` files under `dir`.
+#[test]
+fn stacks_of_a_batch_give_what_stack_gives_alone() {
+    // One job: every stack after the first reuses the stacker of the one
+    // before (same size), a failed stack's among them.
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    let names = many_stacks(&root, 4, 6, 37, 21);
+    write_stack(&root.join("s01b"), 6, 37, 21, 9);
+    let f = root.join("s01b/f3.png");
+    let bytes = fs::read(&f).unwrap();
+    fs::write(&f, &bytes[..bytes.len() / 3]).unwrap();
+    write_stack(&root.join("s02b"), 6, 40, 21, 7); // another size
+    let out = tmp.path().join("out");
+    let o = allfocus(&[
+        "batch",
+        s(&root),
+        "--out",
+        s(&out),
+        "--backend",
+        "cpu",
+        "--jobs",
+        "1",
+    ]);
+    assert!(!o.status.success(), "s01b fails");
+    for name in names.iter().map(String::as_str).chain(["s02b"]) {
+        let alone = tmp.path().join("alone").join(name);
+        let o = allfocus(&[
+            "stack",
+            s(&root.join(name)),
+            "--out",
+            s(&alone),
+            "--backend",
+            "cpu",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        for file in [
+            "aif.png",
+            "height.png",
+            "index.png",
+            "depth.tif",
+            "confidence.tif",
+        ] {
+            assert_eq!(
+                fs::read(out.join(name).join(file)).unwrap(),
+                fs::read(alone.join(file)).unwrap(),
+                "{name}/{file}"
+            );
+        }
+    }
+}
+
 fn summaries(dir: &Path) -> usize {
     let Ok(entries) = fs::read_dir(dir) else {
         return 0;

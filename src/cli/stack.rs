@@ -143,8 +143,16 @@ pub struct Stacked {
     /// The output files, in the output directory.
     pub files: Vec<PathBuf>,
     /// The stacker and the frame source, kept so that the caller decides
-    /// when their memory goes back (see [`run`]).
-    _engine: (Stacker, FrameSource),
+    /// when their memory goes back (see [`run`]) or reuses the stacker.
+    engine: (Stacker, FrameSource),
+}
+
+impl Stacked {
+    /// The stacker, reset and ready for another sweep of the same
+    /// configuration, and the result, whose buffers that sweep can reuse.
+    pub fn into_parts(self) -> (Stacker, StackResult) {
+        (self.engine.0, self.result)
+    }
 }
 
 pub fn run(args: StackArgs) -> Result<()> {
@@ -243,8 +251,11 @@ fn frame_error(e: Error, label: &str) -> anyhow::Error {
     }
 }
 
-/// Makes the stacker of a sweep from its configuration.
-pub type MakeStacker<'a> = &'a (dyn Fn(StackConfig) -> allfocus::Result<Stacker> + Sync);
+/// Makes the stacker of a sweep from its configuration, maybe with the
+/// result of an earlier sweep of the same configuration to finish into (its
+/// buffers are reused).
+pub type MakeStacker<'a> =
+    &'a (dyn Fn(StackConfig) -> allfocus::Result<(Stacker, Option<StackResult>)> + Sync);
 
 /// How [`stack_to_dir_with`] runs, beyond the stacking options; `batch` uses
 /// it to share one backend between many stacks.
@@ -329,9 +340,9 @@ pub fn stack_to_dir_with(
         .with_swing(swing_um)
         .with_focus(opts.focus)
         .with_measure(opts.measure);
-    let mut stacker = match pipeline.stacker {
+    let (mut stacker, kept) = match pipeline.stacker {
         Some(make) => make(config)?,
-        None => Stacker::new(config, opts.backend)?,
+        None => (Stacker::new(config, opts.backend)?, None),
     };
     let setup = t.elapsed();
     let t = Instant::now();
@@ -366,7 +377,13 @@ pub fn stack_to_dir_with(
         progress.iter_mut().for_each(Progress::inc);
     }
     let t = Instant::now();
-    let result = stacker.finish()?;
+    let result = match kept {
+        Some(mut result) => {
+            stacker.finish_into(&mut result)?;
+            result
+        }
+        None => stacker.finish()?,
+    };
     compute += t.elapsed();
     drop(progress);
 
@@ -419,7 +436,7 @@ pub fn stack_to_dir_with(
             result,
             summary,
             files,
-            _engine: (stacker, source),
+            engine: (stacker, source),
         }),
         Err(e) => {
             if created {
