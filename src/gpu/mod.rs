@@ -146,7 +146,18 @@ pub enum AutoPick {
 
 /// Picks a hardware GPU when there is one; a software adapter is slower than
 /// the CPU path on the same cores, so it yields [`AutoPick::Cpu`].
+///
+/// On Linux a machine without a GPU device node (see [`gpu_device_nodes`])
+/// has no hardware adapter to find: the answer is the CPU, without loading
+/// the Vulkan drivers (that probe took 30 of the 56 ms of a whole 512²
+/// `allfocus stack` on a server with only lavapipe).
 pub fn auto_adapter() -> AutoPick {
+    if cfg!(target_os = "linux") && gpu_device_nodes().is_empty() {
+        return AutoPick::Cpu(
+            "auto: no GPU device node on this machine, no /dev/dri/renderD*, /dev/nvidia* or /dev/dxg"
+                .into(),
+        );
+    }
     let Some(adapter) = best_adapter() else {
         return AutoPick::Cpu("auto: no GPU adapter found".into());
     };
@@ -161,6 +172,35 @@ pub fn auto_adapter() -> AutoPick {
         Ok(ctx) => AutoPick::Hardware(ctx),
         Err(e) => AutoPick::Cpu(format!("auto: {} could not be opened: {e}", info.name)),
     }
+}
+
+/// The device nodes through which a Linux process reaches a hardware GPU:
+/// DRM render nodes (`/dev/dri/renderD*`: AMD, Intel, virtio and the
+/// other Mesa drivers), NVIDIA's `/dev/nvidia0`… and WSL's `/dev/dxg`.
+/// Every hardware Vulkan or GL driver opens one of them; a software
+/// rasteriser (lavapipe, llvmpipe) needs none.
+pub fn gpu_device_nodes() -> Vec<std::path::PathBuf> {
+    gpu_device_nodes_under(std::path::Path::new("/dev"))
+}
+
+/// [`gpu_device_nodes`] of a `/dev` at `dev`.
+fn gpu_device_nodes_under(dev: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut nodes: Vec<std::path::PathBuf> = [dev.join("dri"), dev.to_path_buf()]
+        .iter()
+        .filter_map(|dir| std::fs::read_dir(dir).ok())
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            let nvidia = name
+                .strip_prefix("nvidia")
+                .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+            name.starts_with("renderD") || nvidia || name == "dxg"
+        })
+        .collect();
+    nodes.sort();
+    nodes
 }
 
 /// One adapter wgpu sees, for `allfocus info`.
@@ -197,4 +237,38 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::gpu_device_nodes_under;
+
+    #[test]
+    fn gpu_device_nodes_are_render_nodes_nvidia_cards_and_dxg() {
+        let dev = tempfile::tempdir().unwrap();
+        let touch = |p: &str| std::fs::write(dev.path().join(p), b"").unwrap();
+        std::fs::create_dir(dev.path().join("dri")).unwrap();
+        for p in [
+            "null",
+            "card0",
+            "dri/card1",
+            "nvidiactl",
+            "nvidia-uvm",
+            "nvidia",
+            "tty0",
+        ] {
+            touch(p); // no GPU reachable through any of these alone
+        }
+        assert!(gpu_device_nodes_under(dev.path()).is_empty());
+        for p in ["dri/renderD128", "nvidia0", "nvidia12", "dxg"] {
+            touch(p);
+        }
+        let names: Vec<_> = gpu_device_nodes_under(dev.path())
+            .iter()
+            .map(|p| p.strip_prefix(dev.path()).unwrap().display().to_string())
+            .collect();
+        assert_eq!(names, ["dri/renderD128", "dxg", "nvidia0", "nvidia12"]);
+        // No /dev at all: none.
+        assert!(gpu_device_nodes_under(&dev.path().join("missing")).is_empty());
+    }
 }
