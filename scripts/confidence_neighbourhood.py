@@ -3,7 +3,9 @@
 the focus curve"): the RMSE over all mask pixels divided by the RMSE over the
 50 % the score ranks highest, for the confidence map and for agreement with
 the neighbours, -|d - box_R(d)|, a local plane fit and the local RMS of that
-deviation; and the RMSE of the depth map smoothed over (2R+1)².
+deviation; and the RMSE of the depth map smoothed over (2R+1)². Last, two
+rankings that know the truth, as bounds: the error itself and the slope of
+the true surface.
 
     allfocus simulate --scene surface --frame 2 --size 512x512 --seed 1 --out SIM
     allfocus stack SIM --out OUT --backend cpu [--area-radius 2]
@@ -60,3 +62,11 @@ for r in (3, 5, 7, 10, 15):
         f" {ratio(-np.abs(d - plane_fit(r))):.2f}, local RMS {ratio(-box(dev**2, 2)):.2f};"
         f" smoothed depth RMSE {np.sqrt(((box(d, r) - truth)[mask] ** 2).mean()):.4f} µm"
     )
+
+# Bounds from rankings that know the truth: the error itself (no ranking can
+# do better) and the slope of the true surface.
+gy, gx = np.gradient(truth)
+print(
+    f"  knowing the truth: -|error| {ratio(-np.abs(d - truth)):.2f} (the bound),"
+    f" -slope of the true surface {ratio(-np.hypot(gx, gy)):.2f}"
+)
