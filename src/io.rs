@@ -134,8 +134,9 @@ struct Scratch {
     png: png_fast::Scratch,
 }
 
-/// A thread keeps no buffer larger than this between files.
-const MAX_KEPT_SCRATCH: usize = 64 << 20;
+/// A thread keeps no buffer larger than this between files (a 2048² RGB
+/// frame's rows are 12 MiB).
+const MAX_KEPT_SCRATCH: usize = 16 << 20;
 
 thread_local! {
     static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
@@ -152,7 +153,14 @@ fn read_frame(path: &Path, reuse: Vec<u8>, single_page: bool) -> Result<Frame> {
         bytes.clear();
         let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
         let size = file.metadata().map(|m| m.len()).unwrap_or(0);
-        bytes.reserve(usize::try_from(size).unwrap_or(0).saturating_add(1));
+        let size = usize::try_from(size)
+            .unwrap_or(usize::MAX)
+            .saturating_add(1);
+        // A failed allocation is an error, not an abort (as in `fs::read`).
+        bytes.try_reserve(size).map_err(|_| {
+            let e = std::io::Error::new(std::io::ErrorKind::OutOfMemory, "too large to read");
+            Error::io(path, e)
+        })?;
         file.read_to_end(bytes).map_err(|e| Error::io(path, e))?;
         decode_bytes(path, &scratch.file, &mut scratch.png, reuse, single_page)
     })();

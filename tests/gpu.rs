@@ -434,7 +434,13 @@ fn adapters_are_listed_and_auto_prefers_hardware() {
         allfocus::gpu::AutoPick::Hardware(h) => assert!(!h.is_software()),
         allfocus::gpu::AutoPick::Cpu(reason) => {
             assert!(ctx.is_software(), "{reason}");
-            assert!(reason.contains(&ctx.info.name), "{reason}");
+            if allfocus::gpu::gpu_device_nodes().is_empty() && cfg!(target_os = "linux") {
+                // No device a hardware GPU could be reached through: decided
+                // without probing the adapters.
+                assert!(reason.contains("no GPU device node"), "{reason}");
+            } else {
+                assert!(reason.contains(&ctx.info.name), "{reason}");
+            }
         }
     }
 }

@@ -263,11 +263,19 @@ impl StackerPool {
         self.free.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// A kept stacker made for `config`, and its last result, if any.
+    /// A kept stacker made for `config`, and its last result, if any. When
+    /// there is none, the kept ones of other configurations go: a new
+    /// stacker is about to be made, and memory stays that of the stacks in
+    /// flight.
     fn take(&self, config: &StackConfig) -> Option<(Stacker, StackResult)> {
         let mut free = self.lock();
-        let at = free.iter().rposition(|(s, _)| s.config() == config)?;
-        Some(free.swap_remove(at))
+        match free.iter().rposition(|(s, _)| s.config() == config) {
+            Some(at) => Some(free.swap_remove(at)),
+            None => {
+                free.clear();
+                None
+            }
+        }
     }
 
     /// Keeps a stacker whose sweep finished; the oldest goes when full.

@@ -150,9 +150,12 @@ pub enum AutoPick {
 /// On Linux a machine without a GPU device node (see [`gpu_device_nodes`])
 /// has no hardware adapter to find: the answer is the CPU, without loading
 /// the Vulkan drivers (that probe took 30 of the 56 ms of a whole 512²
-/// `allfocus stack` on a server with only lavapipe).
+/// `allfocus stack` on a server with only lavapipe). `ALLFOCUS_PROBE_GPU`
+/// set in the environment probes all the same (a GPU behind a device node
+/// not listed there).
 pub fn auto_adapter() -> AutoPick {
-    if cfg!(target_os = "linux") && gpu_device_nodes().is_empty() {
+    let probe_anyway = std::env::var_os("ALLFOCUS_PROBE_GPU").is_some();
+    if cfg!(target_os = "linux") && !probe_anyway && gpu_device_nodes().is_empty() {
         return AutoPick::Cpu(
             "auto: no GPU device node on this machine, no /dev/dri/renderD*, /dev/nvidia* or /dev/dxg"
                 .into(),
@@ -176,7 +179,8 @@ pub fn auto_adapter() -> AutoPick {
 
 /// The device nodes through which a Linux process reaches a hardware GPU:
 /// DRM render nodes (`/dev/dri/renderD*`: AMD, Intel, virtio and the
-/// other Mesa drivers), NVIDIA's `/dev/nvidia0`… and WSL's `/dev/dxg`.
+/// other Mesa drivers), NVIDIA's `/dev/nvidia0`…, WSL's `/dev/dxg`, and the
+/// vendor drivers of ARM boards (`/dev/mali0`, Qualcomm's `/dev/kgsl-3d0`).
 /// Every hardware Vulkan or GL driver opens one of them; a software
 /// rasteriser (lavapipe, llvmpipe) needs none.
 pub fn gpu_device_nodes() -> Vec<std::path::PathBuf> {
@@ -196,7 +200,8 @@ fn gpu_device_nodes_under(dev: &std::path::Path) -> Vec<std::path::PathBuf> {
             let nvidia = name
                 .strip_prefix("nvidia")
                 .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
-            name.starts_with("renderD") || nvidia || name == "dxg"
+            let arm = name.starts_with("mali") || name.starts_with("kgsl");
+            name.starts_with("renderD") || nvidia || arm || name == "dxg"
         })
         .collect();
     nodes.sort();
@@ -260,14 +265,31 @@ mod tests {
             touch(p); // no GPU reachable through any of these alone
         }
         assert!(gpu_device_nodes_under(dev.path()).is_empty());
-        for p in ["dri/renderD128", "nvidia0", "nvidia12", "dxg"] {
+        for p in [
+            "dri/renderD128",
+            "nvidia0",
+            "nvidia12",
+            "dxg",
+            "mali0",
+            "kgsl-3d0",
+        ] {
             touch(p);
         }
         let names: Vec<_> = gpu_device_nodes_under(dev.path())
             .iter()
             .map(|p| p.strip_prefix(dev.path()).unwrap().display().to_string())
             .collect();
-        assert_eq!(names, ["dri/renderD128", "dxg", "nvidia0", "nvidia12"]);
+        assert_eq!(
+            names,
+            [
+                "dri/renderD128",
+                "dxg",
+                "kgsl-3d0",
+                "mali0",
+                "nvidia0",
+                "nvidia12"
+            ]
+        );
         // No /dev at all: none.
         assert!(gpu_device_nodes_under(&dev.path().join("missing")).is_empty());
     }

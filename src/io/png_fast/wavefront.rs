@@ -65,7 +65,8 @@ unsafe fn unfilter_avx2(
     let steps = w + ROWS - 1;
     let blocks = steps.div_ceil(16);
     let tw = PAD + blocks * 16 + 16;
-    tmp.clear();
+    // Every byte of the rows copied out is stored below: no zeroing but
+    // `above`'s tail.
     tmp.resize(ROWS * tw + tw, 0);
     let (tmp, above) = tmp.split_at_mut(ROWS * tw);
     above[..w].copy_from_slice(prev);
