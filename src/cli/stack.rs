@@ -305,11 +305,19 @@ pub fn stack_to_dir_with(
     let n = source.len();
     // Outputs beside the inputs would become frames of the next run.
     if let Ok(o) = out.canonicalize() {
-        let beside = |p: &PathBuf| {
-            let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
-            dir.unwrap_or(Path::new(".")).canonicalize().ok() == Some(o.clone())
-        };
-        if source.inputs().iter().any(beside) {
+        // Each folder once: a stack's frames mostly share one.
+        let mut folders: Vec<&Path> = source
+            .inputs()
+            .iter()
+            .map(|p| p.parent().filter(|d| !d.as_os_str().is_empty()))
+            .map(|d| d.unwrap_or(Path::new(".")))
+            .collect();
+        folders.sort();
+        folders.dedup();
+        if folders
+            .iter()
+            .any(|d| d.canonicalize().ok().as_ref() == Some(&o))
+        {
             bail!(
                 "--out {} holds input frames: choose another directory",
                 out.display()
