@@ -322,6 +322,10 @@ fn area_sum_row<L: Lane>(v: &[L], a: usize, scratch: &mut [Vec<L>], out: &mut [L
             (count, offset) = (count + 1, offset + (1 << j));
         }
     }
+    // Inlined, so that it is compiled for the caller's vector extension (a
+    // function of its own got only the baseline's SSE2: 10 % of an a = 7
+    // sweep at 128 bits a step).
+    #[inline(always)]
     fn add<L: Lane, const K: usize>(terms: &[&[L]], out: &mut [L]) {
         let terms: &[&[L]; K] = terms[..K].try_into().expect("K terms");
         for x0 in (0..out.len()).step_by(BLOCK) {
