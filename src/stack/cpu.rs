@@ -1436,14 +1436,45 @@ fn copy_gray<T: Copy + Sync>(
     move |row, _, y| row.copy_from_slice(&data[y * w..(y + 1) * w])
 }
 
-fn copy_rgb(data: &[u8], w: usize) -> impl Fn(&mut [u8], &mut [u32], usize) + Sync + '_ {
+fn copy_rgb(
+    data: &[u8],
+    w: usize,
+    simd: Simd,
+) -> impl Fn(&mut [u8], &mut [u32], usize) + Sync + '_ {
     move |row, rgb, y| {
         let src = &data[3 * y * w..3 * (y + 1) * w];
-        for ((l, p), px) in row.iter_mut().zip(rgb.iter_mut()).zip(src.chunks_exact(3)) {
-            *l = luma(px[0], px[1], px[2]);
-            *p = px[0] as u32 | (px[1] as u32) << 8 | (px[2] as u32) << 16;
+        match simd {
+            // SAFETY: `simd` is what the CPU reports (`simd_level`).
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx512 => unsafe { rgb_row_avx512(src, row, rgb) },
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx2 => unsafe { rgb_row_avx2(src, row, rgb) },
+            Simd::Baseline => rgb_row(src, row, rgb),
         }
     }
+}
+
+/// One RGB row's luma and packed pixels. Compiled apart for each vector
+/// extension: in the baseline's SSE2 the stride-3 loads stayed scalar and
+/// took half of an Rgb8 sweep.
+#[inline(always)]
+fn rgb_row(src: &[u8], row: &mut [u8], rgb: &mut [u32]) {
+    for ((l, p), px) in row.iter_mut().zip(rgb.iter_mut()).zip(src.chunks_exact(3)) {
+        *l = luma(px[0], px[1], px[2]);
+        *p = px[0] as u32 | (px[1] as u32) << 8 | (px[2] as u32) << 16;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx2")]
+unsafe fn rgb_row_avx512(src: &[u8], row: &mut [u8], rgb: &mut [u32]) {
+    rgb_row(src, row, rgb)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn rgb_row_avx2(src: &[u8], row: &mut [u8], rgb: &mut [u32]) {
+    rgb_row(src, row, rgb)
 }
 
 impl SweepEngine for CpuStacker {
@@ -1470,10 +1501,10 @@ impl SweepEngine for CpuStacker {
                 e.push_with(&frame, plane, nb, copy_gray(s, w))
             }
             (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => {
-                e.push_with(&frame, plane, nb, copy_rgb(s, w))
+                e.push_with(&frame, plane, nb, copy_rgb(s, w, e.simd))
             }
             (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => {
-                e.push_with(&frame, plane, nb, copy_rgb(s, w))
+                e.push_with(&frame, plane, nb, copy_rgb(s, w, e.simd))
             }
             _ => {
                 return Err(crate::error::Error::FormatMismatch {
