@@ -290,10 +290,14 @@ pub fn measure_reference(
     }
 }
 
-/// The focus value of every pixel of a frame, computed fast: the per-pixel
-/// values row-parallel, then separable area sums (exact integers, equal to
-/// [`measure_reference`]). `out` gets W×H values. The CPU stacker uses it for
-/// every measure but IQM, which it fuses into its own pipeline.
+/// The focus value of every pixel of a frame, computed fast (exact
+/// integers, equal to [`measure_reference`]): the frame's focus values once
+/// into a plane with clamped borders, the per-pixel values from it by direct
+/// indexing, then separable area sums, each output row from its (2a+1) rows
+/// and a running sum along it. `out` gets W×H values. The CPU stacker uses it
+/// for every measure but IQM, which it fuses into its own pipeline. (It was
+/// per pixel through [`point_reference`] and a clamped sum of 2a+1 terms per
+/// pixel: 15 ms a 512² frame, 30× the IQM sweep.)
 pub fn measure_map(
     frame: &FrameView<'_>,
     measure: FocusMeasure,
@@ -304,59 +308,273 @@ pub fn measure_map(
     let (w, h) = (frame.width() as usize, frame.height() as usize);
     let a = p.area_radius as usize;
     let n = w * h;
-    // One or two per-pixel channels, then their area sums.
-    let channels: Vec<Vec<u64>> = if measure == FocusMeasure::Variance {
-        let v: Vec<u64> = (0..n)
-            .into_par_iter()
-            .map(|i| frame.focus_value(i) as u64)
-            .collect();
-        let v2 = v.par_iter().map(|x| x * x).collect();
-        vec![v, v2]
-    } else {
-        let mut pm = vec![0u64; n];
-        pm.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for (x, o) in row.iter_mut().enumerate() {
-                *o =
-                    point_reference(frame, measure, p.dispersion_radius, x as u32, y as u32) as u64;
-            }
-        });
-        vec![pm]
+    // The caller's buffers from its last frame: a stack's frames reuse
+    // their pages (taken out, not borrowed: see `io::read_frame`).
+    let mut sc = MEASURE_SCRATCH.with_borrow_mut(std::mem::take);
+    let MeasureScratch {
+        plane,
+        channels,
+        sums,
+    } = &mut sc;
+    // The plane, `pad` pixels of clamped border around it.
+    let pad = match measure {
+        FocusMeasure::Mlap => p.dispersion_radius.max(1) as usize,
+        _ => 1,
     };
-    let sums: Vec<Vec<u64>> = channels.into_iter().map(|c| box_sum(&c, w, h, a)).collect();
-    out.resize(n, 0);
-    let count = ((2 * a + 1) * (2 * a + 1)) as u64;
-    out.par_iter_mut().enumerate().for_each(|(i, o)| {
-        *o = if measure == FocusMeasure::Variance {
-            (count * sums[1][i] - sums[0][i] * sums[0][i]) as u32
-        } else {
-            sums[0][i] as u32
-        };
-    });
-}
-
-/// Σ over the clamped (2a+1)² area of every pixel, separably: vertical sums
-/// per row, then horizontal sums, both over clamped indices.
-fn box_sum(v: &[u64], w: usize, h: usize, a: usize) -> Vec<u64> {
-    use rayon::prelude::*;
-    let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
-    let mut vert = vec![0u64; w * h];
-    vert.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for j in -(a as isize)..=(a as isize) {
-            let src = &v[clamp(y as isize + j, h) * w..][..w];
-            for (o, s) in row.iter_mut().zip(src) {
-                *o += s;
-            }
+    let pw = w + 2 * pad;
+    plane.resize(pw * (h + 2 * pad), 0);
+    plane.par_chunks_mut(pw).enumerate().for_each(|(py, row)| {
+        let y = py.saturating_sub(pad).min(h - 1);
+        for (px, o) in row.iter_mut().enumerate() {
+            let x = px.saturating_sub(pad).min(w - 1);
+            *o = frame.focus_value(y * w + x) as i64;
         }
     });
-    let mut out = vec![0u64; w * h];
-    out.par_chunks_mut(w)
-        .zip(vert.par_chunks(w))
-        .for_each(|(o, row)| {
-            for (x, ov) in o.iter_mut().enumerate() {
-                *ov = (-(a as isize)..=(a as isize))
-                    .map(|i| row[clamp(x as isize + i, w)])
-                    .sum();
+    // One or two per-pixel channels, then their area sums.
+    /// `f(plane, i)` for the plane index `i` of every pixel, row-parallel.
+    fn point<F: Fn(&[i64], usize) -> u64 + Sync>(
+        plane: &[i64],
+        (w, h, pad): (usize, usize, usize),
+        f: F,
+        c: &mut Vec<u64>,
+    ) {
+        let width = Width::detect();
+        let pw = w + 2 * pad;
+        c.resize(w * h, 0);
+        c.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let base = (y + pad) * pw + pad;
+            point_row_wide(width, plane, base, row, &f)
+        });
+    }
+    let dims = (w, h, pad);
+    let [c0, c1] = channels;
+    match measure {
+        FocusMeasure::Variance => {
+            point(plane, dims, |v, i| v[i] as u64, c0);
+            point(plane, dims, |v, i| (v[i] * v[i]) as u64, c1);
+        }
+        FocusMeasure::Mlap => {
+            let (s, sv) = (
+                p.dispersion_radius as usize,
+                p.dispersion_radius as usize * pw,
+            );
+            let f = |v: &[i64], i: usize| {
+                let c = 2 * v[i];
+                ((c - v[i - s] - v[i + s]).abs() + (c - v[i - sv] - v[i + sv]).abs()) as u64
+            };
+            point(plane, dims, f, c0);
+        }
+        FocusMeasure::Tenengrad => {
+            let f = |v: &[i64], i: usize| {
+                let (u, d) = (i - pw, i + pw);
+                let gx = v[u + 1] + 2 * v[i + 1] + v[d + 1] - v[u - 1] - 2 * v[i - 1] - v[d - 1];
+                let gy = v[d - 1] + 2 * v[d] + v[d + 1] - v[u - 1] - 2 * v[u] - v[u + 1];
+                (gx * gx + gy * gy) as u64
+            };
+            point(plane, dims, f, c0);
+        }
+        FocusMeasure::Iqm => {
+            let f = |_: &[i64], i: usize| {
+                let (x, y) = ((i - pad) % pw, (i - pad) / pw - pad);
+                dispersion_reference(frame, p.dispersion_radius, x as u32, y as u32) as u64
+            };
+            point(plane, dims, f, c0);
+        }
+    }
+    let two = measure == FocusMeasure::Variance;
+    let [s0, s1] = sums;
+    box_sum(c0, w, h, a, s0);
+    if two {
+        box_sum(c1, w, h, a, s1);
+    }
+    out.resize(n, 0);
+    let count = ((2 * a + 1) * (2 * a + 1)) as u64;
+    out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+        let (s0, s1) = (&s0[y * w..][..w], &s1[..]);
+        for (x, o) in o.iter_mut().enumerate() {
+            *o = if two {
+                (count * s1[y * w + x] - s0[x] * s0[x]) as u32
+            } else {
+                s0[x] as u32
+            };
+        }
+    });
+    // A large frame's buffers are not kept.
+    if plane.capacity() <= MAX_KEPT_MEASURE {
+        MEASURE_SCRATCH.with_borrow_mut(|s| *s = sc);
+    }
+}
+
+/// `row[x] = f(plane, base + x)`.
+#[inline(always)]
+fn point_row<F: Fn(&[i64], usize) -> u64>(plane: &[i64], base: usize, row: &mut [u64], f: &F) {
+    for (x, o) in row.iter_mut().enumerate() {
+        *o = f(plane, base + x);
+    }
+}
+
+/// `acc += src`, lane by lane.
+#[inline(always)]
+fn add_row(acc: &mut [u64], src: &[u64]) {
+    for (a, s) in acc.iter_mut().zip(src) {
+        *a += s;
+    }
+}
+
+/// The widest vector extension the CPU has, for [`measure_map`]'s row loops
+/// (left to the baseline's SSE2 they ran at a quarter of the speed); each
+/// `*_wide` function compiles its `#[inline(always)]` body for it.
+#[derive(Clone, Copy)]
+enum Width {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Width {
+    fn detect() -> Width {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512f")
+            {
+                return Width::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                return Width::Avx2;
+            }
+        }
+        Width::Baseline
+    }
+}
+
+fn point_row_wide<F: Fn(&[i64], usize) -> u64>(
+    width: Width,
+    plane: &[i64],
+    base: usize,
+    row: &mut [u64],
+    f: &F,
+) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx2")]
+    fn avx512<F: Fn(&[i64], usize) -> u64>(p: &[i64], b: usize, r: &mut [u64], f: &F) {
+        point_row(p, b, r, f)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2<F: Fn(&[i64], usize) -> u64>(p: &[i64], b: usize, r: &mut [u64], f: &F) {
+        point_row(p, b, r, f)
+    }
+    match width {
+        // SAFETY: `width` is what the CPU reports.
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx512 => unsafe { avx512(plane, base, row, f) },
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx2 => unsafe { avx2(plane, base, row, f) },
+        Width::Baseline => point_row(plane, base, row, f),
+    }
+}
+
+/// `acc −= src`, lane by lane (never below zero: `src` was added before).
+#[inline(always)]
+fn sub_row(acc: &mut [u64], src: &[u64]) {
+    for (a, s) in acc.iter_mut().zip(src) {
+        *a -= s;
+    }
+}
+
+fn sub_row_wide(width: Width, acc: &mut [u64], src: &[u64]) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx2")]
+    fn avx512(acc: &mut [u64], src: &[u64]) {
+        sub_row(acc, src)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(acc: &mut [u64], src: &[u64]) {
+        sub_row(acc, src)
+    }
+    match width {
+        // SAFETY: `width` is what the CPU reports.
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx512 => unsafe { avx512(acc, src) },
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx2 => unsafe { avx2(acc, src) },
+        Width::Baseline => sub_row(acc, src),
+    }
+}
+
+fn add_row_wide(width: Width, acc: &mut [u64], src: &[u64]) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx2")]
+    fn avx512(acc: &mut [u64], src: &[u64]) {
+        add_row(acc, src)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(acc: &mut [u64], src: &[u64]) {
+        add_row(acc, src)
+    }
+    match width {
+        // SAFETY: `width` is what the CPU reports.
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx512 => unsafe { avx512(acc, src) },
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx2 => unsafe { avx2(acc, src) },
+        Width::Baseline => add_row(acc, src),
+    }
+}
+
+/// The buffers of [`measure_map`], kept by each calling thread.
+#[derive(Default)]
+struct MeasureScratch {
+    plane: Vec<i64>,
+    channels: [Vec<u64>; 2],
+    sums: [Vec<u64>; 2],
+}
+
+/// A thread keeps [`MeasureScratch`] only for frames up to this many plane
+/// values (2048² and a border: 5 · 8 · 4 Mi bytes at most).
+const MAX_KEPT_MEASURE: usize = 2100 * 2100;
+
+thread_local! {
+    static MEASURE_SCRATCH: std::cell::RefCell<MeasureScratch> = std::cell::RefCell::default();
+}
+
+/// Σ over the clamped (2a+1)² area of every pixel, separably: bands of rows
+/// in parallel, each keeping a running vertical sum (one row in, one out per
+/// row), then a running sum along each row, clamped at its ends, for the
+/// horizontal sums.
+fn box_sum(v: &[u64], w: usize, h: usize, a: usize, out: &mut Vec<u64>) {
+    use rayon::prelude::*;
+    const BAND: usize = 32;
+    let width = Width::detect();
+    let row = |y: isize| &v[y.clamp(0, h as isize - 1) as usize * w..][..w];
+    out.resize(w * h, 0);
+    out.par_chunks_mut(BAND * w)
+        .enumerate()
+        .for_each(|(band, o)| {
+            let y0 = (band * BAND) as isize;
+            let mut vert = vec![0u64; w];
+            for j in -(a as isize)..=a as isize {
+                add_row_wide(width, &mut vert, row(y0 + j));
+            }
+            for (dy, o) in o.chunks_exact_mut(w).enumerate() {
+                let y = y0 + dy as isize;
+                if dy > 0 {
+                    add_row_wide(width, &mut vert, row(y + a as isize));
+                    sub_row_wide(width, &mut vert, row(y - a as isize - 1));
+                }
+                // Sum of vert over [x − a, x + a], indices clamped to [0, w):
+                // the edge values count once for every index past the edge.
+                let at = |i: isize| vert[i.clamp(0, w as isize - 1) as usize];
+                let mut acc: u64 = (-(a as isize)..=a as isize).map(at).sum();
+                for (x, ov) in o.iter_mut().enumerate() {
+                    *ov = acc;
+                    let x = x as isize;
+                    acc = acc + at(x + a as isize + 1) - at(x - a as isize);
+                }
             }
         });
-    out
 }
