@@ -535,8 +535,9 @@ struct MeasureScratch {
 }
 
 /// A thread keeps [`MeasureScratch`] only for frames up to this many plane
-/// values (2048² and a border: 5 · 8 · 4 Mi bytes at most).
-const MAX_KEPT_MEASURE: usize = 2100 * 2100;
+/// values (1024² and a border: five buffers of 8 bytes a value, 48 MB at
+/// most); larger frames allocate theirs every time.
+const MAX_KEPT_MEASURE: usize = 1100 * 1100;
 
 thread_local! {
     static MEASURE_SCRATCH: std::cell::RefCell<MeasureScratch> = std::cell::RefCell::default();
