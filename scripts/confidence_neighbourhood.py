@@ -5,7 +5,8 @@ the focus curve"): the RMSE over all mask pixels divided by the RMSE over the
 the neighbours, -|d - box_R(d)|, a local plane fit and the local RMS of that
 deviation; and the RMSE of the depth map smoothed over (2R+1)². Last, two
 rankings that know the truth, as bounds: the error itself and the slope of
-the true surface.
+the true surface; and the RMSE by quarter of that slope and by tenth of a
+plane.
 
     allfocus simulate --scene surface --frame 2 --size 512x512 --seed 1 --out SIM
     allfocus stack SIM --out OUT --backend cpu [--area-radius 2]
@@ -70,3 +71,18 @@ print(
     f"  knowing the truth: -|error| {ratio(-np.abs(d - truth)):.2f} (the bound),"
     f" -slope of the true surface {ratio(-np.hypot(gx, gy)):.2f}"
 )
+
+# What the error follows: the RMSE by quarter of the true slope, and by tenth
+# of a plane of the estimated depth (a refinement S-curve would show here).
+slope = np.hypot(gx, gy)[mask]
+edges = np.quantile(slope, [0, 0.25, 0.5, 0.75, 1])
+quarters = [
+    np.sqrt((err[(slope >= lo) & (slope <= hi)] ** 2).mean()) for lo, hi in zip(edges, edges[1:])
+]
+print("  RMSE by quarter of the true slope, flattest first:", " ".join(f"{q:.4f}" for q in quarters))
+truth_json = __import__("json").load(open(f"{sim}/truth.json"))
+step = truth_json["swing_um"] / truth_json["planes"]
+k = (d[mask] - truth_json["plane_z_um"][0]) / step
+tenth = np.clip(((k - np.round(k)) + 0.5) * 10, 0, 9.999).astype(int)
+tenths = [np.sqrt((err[tenth == t] ** 2).mean()) for t in range(10)]
+print("  RMSE by tenth of a plane (-0.5 to 0.5):", " ".join(f"{t:.4f}" for t in tenths))

@@ -15,6 +15,7 @@
 
 use crate::error::{Error, Result};
 use crate::frame::{FrameView, PixelFormat};
+use crate::simd::simd_level;
 
 /// Largest dispersion radius accepted.
 pub const MAX_DISPERSION_RADIUS: u32 = 8;
@@ -293,8 +294,8 @@ pub fn measure_reference(
 /// The focus value of every pixel of a frame, computed fast (exact
 /// integers, equal to [`measure_reference`]): the frame's focus values once
 /// into a plane with clamped borders, the per-pixel values from it by direct
-/// indexing, then separable area sums, each output row from its (2a+1) rows
-/// and a running sum along it. `out` gets W×H values. The CPU stacker uses it
+/// indexing, then separable area sums: running sums down bands of rows and
+/// along each row. `out` gets W×H values. The CPU stacker uses it
 /// for every measure but IQM, which it fuses into its own pipeline. (It was
 /// per pixel through [`point_reference`] and a clamped sum of 2a+1 terms per
 /// pixel: 15 ms a 512² frame, 30× the IQM sweep.)
@@ -338,12 +339,12 @@ pub fn measure_map(
         f: F,
         c: &mut Vec<u64>,
     ) {
-        let width = Width::detect();
+        let simd = simd_level();
         let pw = w + 2 * pad;
         c.resize(w * h, 0);
         c.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
             let base = (y + pad) * pw + pad;
-            point_row_wide(width, plane, base, row, &f)
+            simd.run(|| point_row(plane, base, row, &f))
         });
     }
     let dims = (w, h, pad);
@@ -413,116 +414,16 @@ fn point_row<F: Fn(&[i64], usize) -> u64>(plane: &[i64], base: usize, row: &mut 
     }
 }
 
-/// `acc += src`, lane by lane.
+/// `acc += enter − leave`, lane by lane (`leave` was added before).
 #[inline(always)]
-fn add_row(acc: &mut [u64], src: &[u64]) {
-    for (a, s) in acc.iter_mut().zip(src) {
-        *a += s;
-    }
-}
-
-/// The widest vector extension the CPU has, for [`measure_map`]'s row loops
-/// (left to the baseline's SSE2 they ran at a quarter of the speed); each
-/// `*_wide` function compiles its `#[inline(always)]` body for it.
-#[derive(Clone, Copy)]
-enum Width {
-    Baseline,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-impl Width {
-    fn detect() -> Width {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("avx512f")
-            {
-                return Width::Avx512;
-            }
-            if std::is_x86_feature_detected!("avx2") {
-                return Width::Avx2;
+fn slide_row(acc: &mut [u64], enter: &[u64], leave: Option<&[u64]>) {
+    match leave {
+        Some(leave) => {
+            for ((a, e), l) in acc.iter_mut().zip(enter).zip(leave) {
+                *a = *a + e - l;
             }
         }
-        Width::Baseline
-    }
-}
-
-fn point_row_wide<F: Fn(&[i64], usize) -> u64>(
-    width: Width,
-    plane: &[i64],
-    base: usize,
-    row: &mut [u64],
-    f: &F,
-) {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx2")]
-    fn avx512<F: Fn(&[i64], usize) -> u64>(p: &[i64], b: usize, r: &mut [u64], f: &F) {
-        point_row(p, b, r, f)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn avx2<F: Fn(&[i64], usize) -> u64>(p: &[i64], b: usize, r: &mut [u64], f: &F) {
-        point_row(p, b, r, f)
-    }
-    match width {
-        // SAFETY: `width` is what the CPU reports.
-        #[cfg(target_arch = "x86_64")]
-        Width::Avx512 => unsafe { avx512(plane, base, row, f) },
-        #[cfg(target_arch = "x86_64")]
-        Width::Avx2 => unsafe { avx2(plane, base, row, f) },
-        Width::Baseline => point_row(plane, base, row, f),
-    }
-}
-
-/// `acc −= src`, lane by lane (never below zero: `src` was added before).
-#[inline(always)]
-fn sub_row(acc: &mut [u64], src: &[u64]) {
-    for (a, s) in acc.iter_mut().zip(src) {
-        *a -= s;
-    }
-}
-
-fn sub_row_wide(width: Width, acc: &mut [u64], src: &[u64]) {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx2")]
-    fn avx512(acc: &mut [u64], src: &[u64]) {
-        sub_row(acc, src)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn avx2(acc: &mut [u64], src: &[u64]) {
-        sub_row(acc, src)
-    }
-    match width {
-        // SAFETY: `width` is what the CPU reports.
-        #[cfg(target_arch = "x86_64")]
-        Width::Avx512 => unsafe { avx512(acc, src) },
-        #[cfg(target_arch = "x86_64")]
-        Width::Avx2 => unsafe { avx2(acc, src) },
-        Width::Baseline => sub_row(acc, src),
-    }
-}
-
-fn add_row_wide(width: Width, acc: &mut [u64], src: &[u64]) {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx2")]
-    fn avx512(acc: &mut [u64], src: &[u64]) {
-        add_row(acc, src)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn avx2(acc: &mut [u64], src: &[u64]) {
-        add_row(acc, src)
-    }
-    match width {
-        // SAFETY: `width` is what the CPU reports.
-        #[cfg(target_arch = "x86_64")]
-        Width::Avx512 => unsafe { avx512(acc, src) },
-        #[cfg(target_arch = "x86_64")]
-        Width::Avx2 => unsafe { avx2(acc, src) },
-        Width::Baseline => add_row(acc, src),
+        None => acc.iter_mut().zip(enter).for_each(|(a, e)| *a += e),
     }
 }
 
@@ -550,7 +451,7 @@ thread_local! {
 fn box_sum(v: &[u64], w: usize, h: usize, a: usize, out: &mut Vec<u64>) {
     use rayon::prelude::*;
     const BAND: usize = 32;
-    let width = Width::detect();
+    let simd = simd_level();
     let row = |y: isize| &v[y.clamp(0, h as isize - 1) as usize * w..][..w];
     out.resize(w * h, 0);
     out.par_chunks_mut(BAND * w)
@@ -559,13 +460,13 @@ fn box_sum(v: &[u64], w: usize, h: usize, a: usize, out: &mut Vec<u64>) {
             let y0 = (band * BAND) as isize;
             let mut vert = vec![0u64; w];
             for j in -(a as isize)..=a as isize {
-                add_row_wide(width, &mut vert, row(y0 + j));
+                simd.run(|| slide_row(&mut vert, row(y0 + j), None));
             }
             for (dy, o) in o.chunks_exact_mut(w).enumerate() {
                 let y = y0 + dy as isize;
                 if dy > 0 {
-                    add_row_wide(width, &mut vert, row(y + a as isize));
-                    sub_row_wide(width, &mut vert, row(y - a as isize - 1));
+                    let (enter, leave) = (row(y + a as isize), row(y - a as isize - 1));
+                    simd.run(|| slide_row(&mut vert, enter, Some(leave)));
                 }
                 // Sum of vert over [x − a, x + a], indices clamped to [0, w):
                 // the edge values count once for every index past the edge.

@@ -40,7 +40,7 @@ use std::fs::{self, File};
 use std::io::{BufReader, BufWriter, Cursor, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{self, AtomicBool};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 
 use crossbeam_channel::{Receiver, Sender};
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -469,7 +469,7 @@ impl FrameSource {
     /// into its pixel buffer (8-bit frames), rather than into fresh pages.
     pub fn recycle(&self, frame: Frame) {
         if let Pixels::Gray8(v) | Pixels::Rgb8(v) = frame.into_pixels() {
-            let mut spare = lock(&self.spare);
+            let mut spare = crate::pool::lock(&self.spare);
             if spare.len() < self.window {
                 spare.push(v);
             }
@@ -487,7 +487,7 @@ impl FrameSource {
                 if cancelled.load(atomic::Ordering::Relaxed) {
                     return; // after an error, or the source is gone
                 }
-                let reuse = lock(&spare).pop().unwrap_or_default();
+                let reuse = crate::pool::lock(&spare).pop().unwrap_or_default();
                 let frame = std::panic::catch_unwind(|| read_frame(&path, reuse, true))
                     .unwrap_or_else(|_| {
                         Err(Error::Decode {
@@ -529,11 +529,6 @@ impl FrameSource {
         };
         tiff_page(path, dec)
     }
-}
-
-/// The spare buffers; a decode that panicked left the list consistent.
-fn lock(spare: &Mutex<Vec<Vec<u8>>>) -> MutexGuard<'_, Vec<Vec<u8>>> {
-    spare.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl Drop for FrameSource {

@@ -34,6 +34,7 @@ pub mod io;
 pub mod locate;
 mod pool;
 pub mod sim;
+mod simd;
 pub mod stack;
 pub mod vision;
 

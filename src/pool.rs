@@ -1,4 +1,4 @@
-//! Waiting for work done on the rayon pool.
+//! Waiting for work done on the rayon pool, and locks shared with it.
 
 use crossbeam_channel::{Receiver, TryRecvError};
 
@@ -20,4 +20,12 @@ pub(crate) fn recv_helping_pool<T>(rx: &Receiver<T>) -> Option<T> {
             std::thread::yield_now();
         }
     }
+}
+
+/// Locks `m`, taking the data of a lock poisoned by a panicking job: every
+/// user of this keeps its data consistent between its own statements (a
+/// job that panics has released the lock before, or holds no half-made
+/// change), and the panic itself reaches the caller another way.
+pub(crate) fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }

@@ -21,7 +21,7 @@ use allfocus::{Backend, FocusParams, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::stack::{commit_all, simulated_stack, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
+use super::stack::{simulated_stack, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
 
 pub const LOCATE_JSON: &str = "locate.json";
 pub const OVERLAY_PNG: &str = "overlay.png";
@@ -417,10 +417,13 @@ pub fn run(args: LocateArgs) -> Result<()> {
     let json = serde_json::to_vec_pretty(&report).context("cannot encode locate.json")?;
     let (w, h) = img.dimensions();
     let frame = Frame::rgb8(w, h, img.into_raw())?;
-    commit_all(vec![
-        allfocus::io::stage_bytes(args.out.join(LOCATE_JSON), &json)?,
-        allfocus::io::stage_png(args.out.join(OVERLAY_PNG), &frame)?,
-    ])?;
+    allfocus::io::commit_staged(
+        vec![
+            allfocus::io::stage_bytes(args.out.join(LOCATE_JSON), &json)?,
+            allfocus::io::stage_png(args.out.join(OVERLAY_PNG), &frame)?,
+        ],
+        true,
+    )?;
     for f in report.fingers.iter().chain(&report.pipette) {
         let t = &f.tip;
         say!(

@@ -494,8 +494,3 @@ fn stage_json(path: &Path, value: &impl Serialize) -> allfocus::Result<Staged> {
     bytes.push(b'\n');
     io::stage_bytes(path, &bytes)
 }
-
-/// Syncs every staged file and renames it into place ([`io::commit_staged`]).
-pub fn commit_all(staged: Vec<Staged>) -> allfocus::Result<Vec<PathBuf>> {
-    io::commit_staged(staged, true)
-}

@@ -264,7 +264,7 @@ pub fn run(args: TrackArgs) -> Result<()> {
             &frame,
         )?);
     }
-    super::stack::commit_all(staged)?;
+    allfocus::io::commit_staged(staged, true)?;
     say!(
         "tracked {} sweeps at {} µm/s: success {:.1} % (found {:.1} %), search median {:.2} ms (p99 {:.2}), xy RMS {:.2} µm, z RMS {:.2} µm",
         summary.sweeps,

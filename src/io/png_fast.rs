@@ -21,10 +21,10 @@
 //! does better (zune-png was 2× slower here). Here rows are undone together,
 //! each a column behind the one above, so that their chains run side by
 //! side: 32 rows in the lanes of AVX2 vectors where the CPU has it
-//! ([`wavefront`]: 0.11 ms a 512² frame for any filter), else four rows at
-//! a time for Avg and Paeth (0.12 ms for Avg, 0.32 ms for Paeth, against
-//! 0.37 for Avg row by row). The whole decode is 1.6–1.7× faster than
-//! `png`'s. Paeth uses stb_image's branch-free form of the predictor, as
+//! ([`wavefront`]), else four rows at a time for Avg and Paeth. Reading a
+//! 512² Paeth-filtered frame takes 0.63 ms with the first, 0.82 ms with the
+//! second (`cargo bench --bench png`, docs/performance.md). The whole decode
+//! is 1.6–1.7× faster than `png`'s. Paeth uses stb_image's branch-free form of the predictor, as
 //! `png` does.
 //!
 //! Checks: every chunk's CRC, the zlib stream's Adler-32, and that the stream
@@ -237,7 +237,8 @@ const SLACK: usize = 0;
 /// Undoes the row filters of `raw` (rows of `1 + row_bytes`, and maybe some
 /// bytes more) into `out` (rows of `row_bytes`); `None` on a filter type
 /// above 4. `tmp` is scratch space. One byte per pixel goes 32 rows at a
-/// time where the CPU has AVX2 ([`wavefront`]), else four at a time.
+/// time where the CPU has AVX2 ([`wavefront`]; `ALLFOCUS_SIMD=baseline`
+/// turns it off), else four at a time.
 fn unfilter(
     raw: &[u8],
     out: &mut [u8],
@@ -247,6 +248,8 @@ fn unfilter(
 ) -> Option<()> {
     let rows = out.len() / row_bytes;
     let zeros = vec![0u8; row_bytes];
+    #[cfg(target_arch = "x86_64")]
+    let simd = crate::simd::simd_level();
     let mut y = 0;
     while y < rows {
         let (done, todo) = out.split_at_mut(y * row_bytes);
@@ -262,7 +265,7 @@ fn unfilter(
         #[cfg(target_arch = "x86_64")]
         if bpp == 1
             && y + wavefront::ROWS <= rows
-            && wavefront::unfilter(&raw[y * (row_bytes + 1)..], prev, todo, tmp)
+            && wavefront::unfilter(&raw[y * (row_bytes + 1)..], prev, todo, tmp, simd)
         {
             y += wavefront::ROWS;
             continue;
@@ -486,6 +489,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn wavefront_of_32_rows_matches_the_spec_for_every_filter_mix() {
+        use crate::simd::Simd;
         if !std::is_x86_feature_detected!("avx2") {
             eprintln!("skip: no AVX2, the wavefront is not used on this CPU");
             return;
@@ -513,12 +517,14 @@ mod tests {
                     &raw[w + 1..],
                     &want[..w],
                     &mut got,
-                    &mut tmp
+                    &mut tmp,
+                    Simd::Avx2
                 ));
                 assert_eq!(got, want[w..], "width {w}, kinds {kinds:?}");
             }
         }
-        // Not taken: a filter type above 4, or too few bytes after the rows.
+        // Not taken: too few bytes after the rows, a filter type above 4, no
+        // AVX2.
         let mut raw = random_rows(9, 32, 1, &[1]);
         let prev = [0u8; 9];
         let mut out = vec![0u8; 32 * 9];
@@ -526,10 +532,25 @@ mod tests {
             &raw[..32 * 10 + SLACK - 1],
             &prev,
             &mut out,
-            &mut tmp
+            &mut tmp,
+            Simd::Avx2
         ));
         raw[5 * 10] = 5;
-        assert!(!wavefront::unfilter(&raw, &prev, &mut out, &mut tmp));
+        assert!(!wavefront::unfilter(
+            &raw,
+            &prev,
+            &mut out,
+            &mut tmp,
+            Simd::Avx2
+        ));
+        raw[5 * 10] = 1;
+        assert!(!wavefront::unfilter(
+            &raw,
+            &prev,
+            &mut out,
+            &mut tmp,
+            Simd::Baseline
+        ));
         assert!(
             out.iter().all(|&b| b == 0),
             "nothing written when not taken"

@@ -26,7 +26,9 @@ use std::any::Any;
 #[cfg(test)]
 use std::cell::Cell;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
+
+use crate::pool::lock;
 
 use crossbeam_channel::{Receiver, Sender};
 use rayon::prelude::*;
@@ -41,6 +43,7 @@ use super::{
 use crate::error::Result;
 use crate::focus::{measure_map, FocusMeasure, FocusParams};
 use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice, Pixels};
+use crate::simd::{simd_level, Simd};
 
 /// Frames processed together at most; the engine holds two batches of
 /// frames (one being filled, one being processed), which bounds its frame
@@ -861,12 +864,6 @@ enum Done<L: Lane, S: Sample, P: Pix> {
     },
 }
 
-/// The hand-over cell; a job that panicked released it first, so a poisoned
-/// lock holds consistent data.
-fn lock<S>(handoff: &Mutex<Handoff<S>>) -> MutexGuard<'_, Handoff<S>> {
-    handoff.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// Rows per band: enough bands to balance the threads, few enough halo rows.
 fn band_rows(h: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
@@ -1367,34 +1364,6 @@ fn select_block<L: Lane, P: Pix, Q: Widen>(
     *st.prev = *iqm;
 }
 
-/// Which vector extension the hot loops are compiled for at run time.
-#[derive(Clone, Copy, PartialEq, Eq, Debug)]
-enum Simd {
-    Baseline,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-fn simd_level() -> Simd {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let forced = std::env::var("ALLFOCUS_SIMD").ok();
-        let allow = |level: &str| forced.as_deref().is_none_or(|f| f == level);
-        if allow("avx512")
-            && std::is_x86_feature_detected!("avx512bw")
-            && std::is_x86_feature_detected!("avx512f")
-        {
-            return Simd::Avx512;
-        }
-        if allow("avx2") && std::is_x86_feature_detected!("avx2") {
-            return Simd::Avx2;
-        }
-    }
-    Simd::Baseline
-}
-
 enum Inner {
     Gray8Narrow(Engine<u16, u8, u8>),
     Gray8Wide(Engine<u32, u8, u8>),
@@ -1443,38 +1412,19 @@ fn copy_rgb(
 ) -> impl Fn(&mut [u8], &mut [u32], usize) + Sync + '_ {
     move |row, rgb, y| {
         let src = &data[3 * y * w..3 * (y + 1) * w];
-        match simd {
-            // SAFETY: `simd` is what the CPU reports (`simd_level`).
-            #[cfg(target_arch = "x86_64")]
-            Simd::Avx512 => unsafe { rgb_row_avx512(src, row, rgb) },
-            #[cfg(target_arch = "x86_64")]
-            Simd::Avx2 => unsafe { rgb_row_avx2(src, row, rgb) },
-            Simd::Baseline => rgb_row(src, row, rgb),
-        }
+        simd.run(|| rgb_row(src, row, rgb))
     }
 }
 
-/// One RGB row's luma and packed pixels. Compiled apart for each vector
-/// extension: in the baseline's SSE2 the stride-3 loads stayed scalar and
-/// took half of an Rgb8 sweep.
+/// One RGB row's luma and packed pixels, run through [`Simd::run`]: in the
+/// baseline's SSE2 the stride-3 loads stayed scalar and took half of an Rgb8
+/// sweep.
 #[inline(always)]
 fn rgb_row(src: &[u8], row: &mut [u8], rgb: &mut [u32]) {
     for ((l, p), px) in row.iter_mut().zip(rgb.iter_mut()).zip(src.chunks_exact(3)) {
         *l = luma(px[0], px[1], px[2]);
         *p = px[0] as u32 | (px[1] as u32) << 8 | (px[2] as u32) << 16;
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx2")]
-unsafe fn rgb_row_avx512(src: &[u8], row: &mut [u8], rgb: &mut [u32]) {
-    rgb_row(src, row, rgb)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn rgb_row_avx2(src: &[u8], row: &mut [u8], rgb: &mut [u32]) {
-    rgb_row(src, row, rgb)
 }
 
 impl SweepEngine for CpuStacker {
@@ -1584,7 +1534,7 @@ mod tests {
 
     use super::{frames_per_batch, BATCH, BLOCK};
     use crate::frame::{Frame, PixelFormat, Pixels};
-    use crate::stack::{reference::stack_reference, Backend, StackConfig, Stacker};
+    use crate::stack::{reference::stack_reference, Backend, StackConfig, StackResult, Stacker};
 
     thread_local! {
         /// Batches this thread handed to a running job.
@@ -1655,15 +1605,20 @@ mod tests {
                 (s.finish().unwrap(), HANDOFFS.with(Cell::get) - before)
             });
             assert_eq!(handoffs, 2, "a = {a}");
-            assert_eq!(got.index, want.index, "a = {a}");
-            assert_eq!(got.aif, want.aif, "a = {a}");
-            assert_eq!(got.height_map, want.height_map, "a = {a}");
-            assert_eq!(got.peak, want.peak, "a = {a}");
-            // The neighbours and the running sum see every frame once, in
-            // order: a batch lost, repeated or reordered changes these.
-            assert_eq!(got.depth_um, want.depth_um, "a = {a}");
-            assert_eq!(got.confidence, want.confidence, "a = {a}");
+            assert_same(&got, &want, &format!("a = {a}"));
         }
+    }
+
+    /// Every output of `got` equals `want`'s. (The neighbours and the running
+    /// sum behind depth and confidence see every frame once, in order: a
+    /// batch lost, repeated or reordered changes those.)
+    fn assert_same(got: &StackResult, want: &StackResult, tag: &str) {
+        assert_eq!(got.index, want.index, "{tag}");
+        assert_eq!(got.aif, want.aif, "{tag}");
+        assert_eq!(got.height_map, want.height_map, "{tag}");
+        assert_eq!(got.peak, want.peak, "{tag}");
+        assert_eq!(got.depth_um, want.depth_um, "{tag}");
+        assert_eq!(got.confidence, want.confidence, "{tag}");
     }
 
     #[test]
@@ -1699,11 +1654,11 @@ mod tests {
                     s.push(f, k).unwrap();
                 }
                 let got = s.finish().unwrap();
-                let tag = format!("{format:?}, {per_batch} frames a batch");
-                assert_eq!(got.index, want.index, "{tag}");
-                assert_eq!(got.aif, want.aif, "{tag}");
-                assert_eq!(got.depth_um, want.depth_um, "{tag}");
-                assert_eq!(got.confidence, want.confidence, "{tag}");
+                assert_same(
+                    &got,
+                    &want,
+                    &format!("{format:?}, {per_batch} frames a batch"),
+                );
             }
         }
         BATCHES_BYTES_SET.with(|b| b.set(None));

@@ -20,6 +20,8 @@
 
 use std::arch::x86_64::*;
 
+use crate::simd::Simd;
+
 /// Rows undone together.
 pub const ROWS: usize = 32;
 /// Bytes the loads read past the last filtered row of a group.
@@ -28,18 +30,25 @@ pub const SLACK: usize = 16;
 /// Undoes rows `0..ROWS` of `raw` (rows of `1 + w` bytes, each led by its
 /// filter type) into `out` (rows of `w` bytes), the row above being `prev`
 /// (zeros above the image). `false`, with nothing written, when a filter
-/// type is above 4 or `raw` lacks [`SLACK`] bytes after the group.
-pub fn unfilter(raw: &[u8], prev: &[u8], out: &mut [u8], scratch: &mut Vec<u8>) -> bool {
+/// type is above 4, `raw` lacks [`SLACK`] bytes after the group, or `simd`
+/// (from [`crate::simd::simd_level`]) has no AVX2.
+pub fn unfilter(
+    raw: &[u8],
+    prev: &[u8],
+    out: &mut [u8],
+    scratch: &mut Vec<u8>,
+    simd: Simd,
+) -> bool {
     let w = prev.len();
     let stride = w + 1;
     if w == 0 || raw.len() < ROWS * stride + SLACK || out.len() < ROWS * w {
         return false;
     }
     let kinds: [u8; ROWS] = std::array::from_fn(|i| raw[i * stride]);
-    if kinds.iter().any(|&k| k > 4) || !std::is_x86_feature_detected!("avx2") {
+    if kinds.iter().any(|&k| k > 4) || simd == Simd::Baseline {
         return false;
     }
-    // SAFETY: AVX2 is present; the lengths were checked above.
+    // SAFETY: `simd` has AVX2; the lengths were checked above.
     unsafe { unfilter_avx2(raw, prev, out, &kinds, scratch) };
     true
 }
