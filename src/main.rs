@@ -6,6 +6,41 @@
 
 mod cli;
 
+/// The command-line tool allocates through jemalloc with transparent huge
+/// pages (Linux only; the library leaves the allocator to its embedder).
+/// A `stack` process touches about 25 MB once: the stacker's state, the
+/// batches, the decoded frames and the outputs. In 4 KiB pages that is some
+/// 5800 page faults, each of them a trap, a page allocation and a cgroup
+/// charge, and a fifth of the process's CPU time (`perf record`); jemalloc
+/// carves its allocations out of 2 MiB-aligned extents that it advises
+/// `MADV_HUGEPAGE`, so the kernel maps them in 2 MiB pages: about 750 faults,
+/// and fewer TLB misses in the sweep kernels (docs/performance.md). glibc's
+/// `malloc` maps each allocation above 128 KiB on its own, unaligned, so
+/// advising them does not help. One arena (`narenas:1`) rather than one per
+/// thread keeps the huge pages few (peak RSS 37 against 47 MB on a 30 × 512²
+/// stack); the process allocates little but large buffers, so the arena's
+/// lock is not contended. `_RJEM_MALLOC_CONF=thp:never` turns the huge pages
+/// off at run time.
+#[cfg(target_os = "linux")]
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
+/// jemalloc's compiled-in options (`malloc_conf`, read before `main`; the
+/// environment's `_RJEM_MALLOC_CONF` is read after it and overrides it).
+#[cfg(target_os = "linux")]
+#[export_name = "_rjem_malloc_conf"]
+static JEMALLOC_CONF: JemallocConf =
+    JemallocConf(c"thp:always,metadata_thp:auto,narenas:1".as_ptr());
+
+/// A C string pointer jemalloc reads as `const char *malloc_conf`.
+#[cfg(target_os = "linux")]
+#[repr(transparent)]
+struct JemallocConf(*const std::ffi::c_char);
+
+// SAFETY: the pointer is to a string literal, immutable for the whole run.
+#[cfg(target_os = "linux")]
+unsafe impl Sync for JemallocConf {}
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};

@@ -68,9 +68,16 @@ pub(super) fn decode_with(bytes: &[u8], scratch: &mut Scratch, reuse: Vec<u8>) -
     let png = Parsed::new(bytes)?;
     png.inflate(scratch)?;
     let row_bytes = png.width * png.bpp;
-    let mut out = reuse;
     // Every byte is written by `unfilter`: the old contents do not matter.
-    out.resize(row_bytes * png.height, 0);
+    // A buffer too small is replaced by a zeroed allocation, which fresh
+    // pages give without a pass of their own (`resize` would write the zeros).
+    let len = row_bytes * png.height;
+    let mut out = if reuse.capacity() >= len {
+        reuse
+    } else {
+        vec![0; len]
+    };
+    out.resize(len, 0);
     unfilter(
         &scratch.raw,
         &mut out,
