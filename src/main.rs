@@ -99,7 +99,7 @@ fn main() -> ExitCode {
     } else {
         "allfocus=warn"
     };
-    let _runtime_dir = RuntimeDir::ensure();
+    ensure_runtime_dir();
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or(filter))
         .format_timestamp(None)
         .init();
@@ -142,32 +142,29 @@ fn usage_error(e: clap::Error) -> ExitCode {
 
 /// Mesa's Vulkan drivers print "XDG_RUNTIME_DIR is invalid or not set" when
 /// that variable is missing (headless servers, containers). Where it is, this
-/// points it at a private 0700 directory for the life of the process, so that
-/// stderr carries only allfocus's own lines. Removed on drop.
-struct RuntimeDir(Option<std::path::PathBuf>);
-
-impl RuntimeDir {
-    fn ensure() -> Self {
-        if std::env::var_os("XDG_RUNTIME_DIR").is_some() || !cfg!(unix) {
-            return RuntimeDir(None);
-        }
-        let dir = std::env::temp_dir().join(format!("allfocus-runtime-{}", std::process::id()));
-        let mut builder = std::fs::DirBuilder::new();
-        #[cfg(unix)]
-        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
-        if builder.create(&dir).is_err() {
-            return RuntimeDir(None);
-        }
+/// points it at `$TMPDIR/allfocus-runtime-UID`, a 0700 directory of the user's
+/// own, so that stderr carries only allfocus's own lines. The directory is
+/// kept: one per user, however many runs (a directory per run was left behind
+/// by every run that was killed). One that someone else made, or that is a
+/// link or open to others, is not used.
+#[cfg(target_os = "linux")]
+fn ensure_runtime_dir() {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+        return;
+    }
+    // SAFETY: getuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::getuid() };
+    let dir = std::env::temp_dir().join(format!("allfocus-runtime-{uid}"));
+    let _ = std::fs::DirBuilder::new().mode(0o700).create(&dir);
+    let Ok(meta) = std::fs::symlink_metadata(&dir) else {
+        return;
+    };
+    if meta.is_dir() && meta.uid() == uid && meta.permissions().mode() & 0o777 == 0o700 {
         // Still single-threaded here: nothing else reads the environment.
         std::env::set_var("XDG_RUNTIME_DIR", &dir);
-        RuntimeDir(Some(dir))
     }
 }
 
-impl Drop for RuntimeDir {
-    fn drop(&mut self) {
-        if let Some(dir) = &self.0 {
-            let _ = std::fs::remove_dir_all(dir);
-        }
-    }
-}
+#[cfg(not(target_os = "linux"))]
+fn ensure_runtime_dir() {}
