@@ -506,7 +506,7 @@ fn gray8_every_simd_level_equals_reference() {
     };
     for (w, h) in [(1, 1), (63, 17), (65, 3), (130, 40)] {
         for r in [1, 2] {
-            for a in [0, 1, 2, 3, 7] {
+            for a in [0, 1, 2, 3, 7, 15, 16] {
                 let n = 10;
                 let cfg = StackConfig::new(w, h, PixelFormat::Gray8, n)
                     .with_swing(15.0)
