@@ -47,14 +47,16 @@ use crate::simd::{simd_level, Simd};
 
 /// Frames processed together at most; the engine holds two batches of
 /// frames (one being filled, one being processed), which bounds its frame
-/// memory.
-pub const BATCH: usize = 8;
+/// memory. 10 divides every sweep of paper B's system (N = 30·FRAME), so no
+/// sweep ends on a part batch, which costs a whole state pass for fewer
+/// frames (the 512², a = 2 bench: +3 % over 8, the median of 8 paired runs).
+pub const BATCH: usize = 10;
 
 /// The bytes the two batches' frame copies may take: large frames come in
 /// smaller batches (at least one frame each). 2048² grey keeps whole
-/// batches; a 3-megapixel RGB frame (16 MB copied: luma and packed pixels)
-/// comes two at a time, 63 rather than 250 MB.
-const BATCHES_BYTES: usize = 72 << 20;
+/// batches (84 MB); a 3-megapixel RGB frame (16 MB copied: luma and packed
+/// pixels) comes two at a time, 63 rather than 314 MB.
+const BATCHES_BYTES: usize = 88 << 20;
 
 /// Frames per batch for copies of `slot_bytes` each.
 fn frames_per_batch(slot_bytes: usize) -> usize {
@@ -1585,11 +1587,11 @@ mod tests {
     fn batches_handed_to_the_running_job_give_the_reference() {
         // On a pool of one, the caller runs on the pool's thread: the job
         // spawned by a flush cannot start before the caller waits, so the
-        // next flush finds it running and hands its batch over. With 29
+        // next flush finds it running and hands its batch over. With 3·BATCH + 5
         // frames: flush 1 starts a job, flush 2 hands over (and its wait
         // runs the job through both batches), flush 3 starts a new job, and
         // the partial flush of `finish` hands over again.
-        let (w, h, n) = (45u32, 23u32, 29usize);
+        let (w, h, n) = (45u32, 23u32, 3 * BATCH + 5);
         let frames = noise(w, h, n);
         for a in [2, 7] {
             let mut cfg = StackConfig::new(w, h, PixelFormat::Gray8, n);
@@ -1671,7 +1673,7 @@ mod tests {
 
     #[test]
     fn a_job_panic_with_a_batch_handed_over_reaches_the_caller_and_drop_is_clean() {
-        let (w, h, n) = (33u32, 17u32, 29usize);
+        let (w, h, n) = (33u32, 17u32, 3 * BATCH + 5);
         let frames = noise(w, h, n);
         let cfg = StackConfig::new(w, h, PixelFormat::Gray8, n);
         // Fault 0: the job's own batch panics while the next one waits,
