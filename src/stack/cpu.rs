@@ -53,10 +53,11 @@ use crate::simd::{simd_level, Simd};
 pub const BATCH: usize = 10;
 
 /// The bytes the two batches' frame copies may take: large frames come in
-/// smaller batches (at least one frame each). 2048² grey keeps whole
-/// batches (84 MB); a 3-megapixel RGB frame (16 MB copied: luma and packed
+/// smaller batches (at least one frame each). 2048² grey comes 8 frames at
+/// a time (67 MB; batches of 10 ran 5 % slower there, its batch no longer
+/// in cache); a 3-megapixel RGB frame (16 MB copied: luma and packed
 /// pixels) comes two at a time, 63 rather than 314 MB.
-const BATCHES_BYTES: usize = 88 << 20;
+const BATCHES_BYTES: usize = 72 << 20;
 
 /// Frames per batch for copies of `slot_bytes` each.
 fn frames_per_batch(slot_bytes: usize) -> usize {
@@ -1666,8 +1667,8 @@ mod tests {
         BATCHES_BYTES_SET.with(|b| b.set(None));
         assert_eq!(frames_per_batch(1 << 30), 1);
         assert_eq!(frames_per_batch(1), BATCH);
-        // 2048² grey keeps whole batches; a 3-megapixel RGB frame does not.
-        assert_eq!(frames_per_batch(2050 * 2048), BATCH);
+        // 2048² grey comes 8 at a time, a 3-megapixel RGB frame 2.
+        assert_eq!(frames_per_batch(2050 * 2048), 8);
         assert_eq!(frames_per_batch(2050 * 1536 + 2048 * 1536 * 4), 2);
     }
 
