@@ -1,13 +1,17 @@
 #!/usr/bin/env python3
 """Whole-process A/B timing of `allfocus stack` builds, alternately.
 
-    scripts/ab_stack.py STACK ROUNDS BIN...
+    scripts/ab_stack.py STACK ROUNDS VARIANT...
 
-Runs `BIN stack STACK --out TMP --backend cpu` for every BIN in turn, ROUNDS
-times, so that the load of the shared machine weighs on all builds alike, and
-prints the median and minimum wall time of each (process spawn included,
-about 1 ms here). STACK is anything `allfocus stack` takes: a folder of
-frames or an `allfocus simulate` folder.
+VARIANT is a binary, optionally followed by `;` and environment settings
+separated by `|`, e.g. `target/release/allfocus;_RJEM_MALLOC_CONF=thp:never`
+(the same build with the huge pages off). Runs `BIN stack STACK --out TMP
+--backend cpu` (plus the words of $EXTRA, e.g. EXTRA="--area-radius 2") for
+every variant in turn, ROUNDS times, so that the load of the shared machine
+weighs on all alike, and prints for each the median, quartiles and minimum
+wall time (process spawn included, about 1 ms here) and the median CPU time
+(user + system, from wait4). STACK is anything `allfocus stack` takes: a
+folder of frames or an `allfocus simulate` folder.
 """
 import os
 import shutil
@@ -17,17 +21,30 @@ import sys
 import tempfile
 import time
 
-stack, rounds, bins = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
-times = {b: [] for b in bins}
+stack, rounds, variants = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+extra = os.environ.get("EXTRA", "").split()
+wall = {v: [] for v in variants}
+cpu = {v: [] for v in variants}
 with tempfile.TemporaryDirectory() as tmp:
     out = os.path.join(tmp, "out")
     for _ in range(rounds):
-        for b in bins:
+        for v in variants:
+            binary, _, settings = v.partition(";")
+            env = dict(os.environ)
+            for kv in filter(None, settings.split("|")):
+                key, value = kv.split("=", 1)
+                env[key] = value
             shutil.rmtree(out, ignore_errors=True)
             t = time.perf_counter()
-            subprocess.run([b, "stack", stack, "--out", out, "--backend", "cpu"],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
-            times[b].append(time.perf_counter() - t)
-for b in bins:
-    v = times[b]
-    print(f"{b}: median {statistics.median(v) * 1e3:.1f} ms, min {min(v) * 1e3:.1f} ms")
+            p = subprocess.Popen([binary, "stack", stack, "--out", out, "--backend", "cpu"] + extra,
+                                 env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            _, status, usage = os.wait4(p.pid, 0)
+            wall[v].append(time.perf_counter() - t)
+            cpu[v].append(usage.ru_utime + usage.ru_stime)
+            if status != 0:
+                sys.exit(f"{v}: allfocus stack failed")
+for v in variants:
+    w = wall[v]
+    q = statistics.quantiles(w, n=4) if len(w) > 1 else [w[0]] * 3
+    print(f"{v}: median {statistics.median(w) * 1e3:.1f} ms (q1 {q[0] * 1e3:.1f}, q3 {q[2] * 1e3:.1f}), "
+          f"min {min(w) * 1e3:.1f} ms, CPU median {statistics.median(cpu[v]) * 1e3:.1f} ms")
