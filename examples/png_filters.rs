@@ -18,7 +18,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let (w, h) = (img.width(), img.height());
         let (bytes, color): (Vec<u8>, _) = if name == "index.png" {
             let v = img.to_luma16().into_raw();
-            (v.iter().flat_map(|p| p.to_ne_bytes()).collect(), ExtendedColorType::L16)
+            (
+                v.iter().flat_map(|p| p.to_ne_bytes()).collect(),
+                ExtendedColorType::L16,
+            )
         } else {
             (img.to_luma8().into_raw(), ExtendedColorType::L8)
         };
@@ -42,7 +45,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 size = out.len();
             }
             times.sort_by(f64::total_cmp);
-            println!("{name:12} {filter_name:9} {:.3} ms {size} B", times[times.len() / 2]);
+            println!(
+                "{name:12} {filter_name:9} {:.3} ms {size} B",
+                times[times.len() / 2]
+            );
         }
     }
     Ok(())
