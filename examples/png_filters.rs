@@ -4,26 +4,32 @@
 //!
 //!     cargo run --release --example png_filters -- OUT
 //!
-//! OUT is a folder `allfocus stack` wrote (aif.png, height.png, index.png);
-//! each file is encoded 30 times per filter at the fast compression level
+//! OUT is a folder `allfocus stack` wrote; each of its aif.png (absent for
+//! 16-bit input, whose AIF is a TIFF), height.png and index.png is encoded 30
+//! times per filter, in its own pixel format, at the fast compression level
 //! the outputs use, and the median time and the size are printed.
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{ExtendedColorType, ImageEncoder};
+use image::{ColorType, ExtendedColorType, ImageEncoder};
 use std::time::Instant;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = std::env::args().nth(1).ok_or("usage: png_filters OUT")?;
     for name in ["aif.png", "height.png", "index.png"] {
-        let img = image::open(format!("{dir}/{name}"))?;
+        let path = format!("{dir}/{name}");
+        if !std::path::Path::new(&path).exists() {
+            println!("{name:12} (none)");
+            continue;
+        }
+        let img = image::open(&path)?;
         let (w, h) = (img.width(), img.height());
-        let (bytes, color): (Vec<u8>, _) = if name == "index.png" {
-            let v = img.to_luma16().into_raw();
-            (
-                v.iter().flat_map(|p| p.to_ne_bytes()).collect(),
-                ExtendedColorType::L16,
-            )
-        } else {
-            (img.to_luma8().into_raw(), ExtendedColorType::L8)
+        let (bytes, color): (Vec<u8>, _) = match img.color() {
+            ColorType::L16 => {
+                let v = img.to_luma16().into_raw();
+                let bytes = v.iter().flat_map(|p| p.to_ne_bytes()).collect();
+                (bytes, ExtendedColorType::L16)
+            }
+            ColorType::Rgb8 => (img.to_rgb8().into_raw(), ExtendedColorType::Rgb8),
+            _ => (img.to_luma8().into_raw(), ExtendedColorType::L8),
         };
         let filters = [
             ("adaptive", FilterType::Adaptive),

@@ -23,12 +23,13 @@ import time
 
 stack, rounds, variants = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 extra = os.environ.get("EXTRA", "").split()
-wall = {v: [] for v in variants}
-cpu = {v: [] for v in variants}
+# By position, so that the same variant may be given twice (an A/A run).
+wall = [[] for _ in variants]
+cpu = [[] for _ in variants]
 with tempfile.TemporaryDirectory() as tmp:
     out = os.path.join(tmp, "out")
     for _ in range(rounds):
-        for v in variants:
+        for i, v in enumerate(variants):
             binary, _, settings = v.partition(";")
             env = dict(os.environ)
             for kv in filter(None, settings.split("|")):
@@ -39,12 +40,13 @@ with tempfile.TemporaryDirectory() as tmp:
             p = subprocess.Popen([binary, "stack", stack, "--out", out, "--backend", "cpu"] + extra,
                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             _, status, usage = os.wait4(p.pid, 0)
-            wall[v].append(time.perf_counter() - t)
-            cpu[v].append(usage.ru_utime + usage.ru_stime)
-            if status != 0:
+            p.returncode = os.waitstatus_to_exitcode(status)
+            wall[i].append(time.perf_counter() - t)
+            cpu[i].append(usage.ru_utime + usage.ru_stime)
+            if p.returncode != 0:
                 sys.exit(f"{v}: allfocus stack failed")
-for v in variants:
-    w = wall[v]
+for i, v in enumerate(variants):
+    w = wall[i]
     q = statistics.quantiles(w, n=4) if len(w) > 1 else [w[0]] * 3
     print(f"{v}: median {statistics.median(w) * 1e3:.1f} ms (q1 {q[0] * 1e3:.1f}, q3 {q[2] * 1e3:.1f}), "
-          f"min {min(w) * 1e3:.1f} ms, CPU median {statistics.median(cpu[v]) * 1e3:.1f} ms")
+          f"min {min(w) * 1e3:.1f} ms, CPU median {statistics.median(cpu[i]) * 1e3:.1f} ms")

@@ -4,11 +4,13 @@
     scripts/stack_vs_enfuse.py STACK ROUNDS 'BIN [ARGS]'...
 
 Each round runs enfuse once on STACK's frame_*.png, then every BIN three
-times (`BIN stack STACK --out TMP --backend cpu ARGS`); prints enfuse's
+times (`BIN stack STACK --out TMP --backend cpu ARGS`; each 'BIN [ARGS]'
+is split like a shell command line); prints enfuse's
 median and each build's median with its ratio to enfuse. Interleaving them
 keeps the shared machine's load out of the ratios. Needs enfuse.
 """
 import glob
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -28,18 +30,19 @@ def run(cmd):
     return time.perf_counter() - t
 
 
-times = {b: [] for b in ["enfuse"] + builds}
+enfuse_times = []
+times = [[] for _ in builds]  # by position: the same build may be given twice
 with tempfile.TemporaryDirectory() as tmp:
     for _ in range(rounds):
-        times["enfuse"].append(run(["enfuse", "--exposure-weight=0", "--saturation-weight=0",
+        enfuse_times.append(run(["enfuse", "--exposure-weight=0", "--saturation-weight=0",
                                     "--contrast-weight=1", "--hard-mask", "-o", tmp + "/e.png"] + frames))
-        for b in builds:
-            binary, *args = b.split()
+        for i, b in enumerate(builds):
+            binary, *args = shlex.split(b)
             for _ in range(3):
                 shutil.rmtree(tmp + "/out", ignore_errors=True)
-                times[b].append(run([binary, "stack", stack, "--out", tmp + "/out", "--backend", "cpu"] + args))
-enfuse = statistics.median(times["enfuse"])
+                times[i].append(run([binary, "stack", stack, "--out", tmp + "/out", "--backend", "cpu"] + args))
+enfuse = statistics.median(enfuse_times)
 print(f"enfuse: median {enfuse * 1e3:.0f} ms")
-for b in builds:
-    m = statistics.median(times[b])
+for i, b in enumerate(builds):
+    m = statistics.median(times[i])
     print(f"{b}: median {m * 1e3:.1f} ms, {enfuse / m:.1f}x faster than enfuse")

@@ -7,13 +7,15 @@
 mod cli;
 
 /// The command-line tool allocates through jemalloc with transparent huge
-/// pages (Linux only; the library leaves the allocator to its embedder).
+/// pages (x86-64 Linux only: jemalloc is built for the build machine's page
+/// size, and arm64 kernels run 4, 16 or 64 KiB pages; the library leaves the
+/// allocator to its embedder).
 /// A `stack` process touches about 25 MB once: the stacker's state, the
 /// batches, the decoded frames and the outputs. In 4 KiB pages that is some
 /// 5800 page faults, each of them a trap, a page allocation and a cgroup
 /// charge, and a fifth of the process's CPU time (`perf record`); jemalloc
 /// carves its allocations out of 2 MiB-aligned extents that it advises
-/// `MADV_HUGEPAGE`, so the kernel maps them in 2 MiB pages: about 750 faults,
+/// `MADV_HUGEPAGE`, so the kernel maps them in 2 MiB pages: 1700–2200 faults,
 /// and fewer TLB misses in the sweep kernels (docs/performance.md). glibc's
 /// `malloc` maps each allocation above 128 KiB on its own, unaligned, so
 /// advising them does not help. One arena (`narenas:1`) rather than one per
@@ -21,24 +23,24 @@ mod cli;
 /// stack); the process allocates little but large buffers, so the arena's
 /// lock is not contended. `_RJEM_MALLOC_CONF=thp:never` turns the huge pages
 /// off at run time.
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
 #[global_allocator]
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 /// jemalloc's compiled-in options (`malloc_conf`, read before `main`; the
 /// environment's `_RJEM_MALLOC_CONF` is read after it and overrides it).
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
 #[export_name = "_rjem_malloc_conf"]
 static JEMALLOC_CONF: JemallocConf =
     JemallocConf(c"thp:always,metadata_thp:auto,narenas:1".as_ptr());
 
 /// A C string pointer jemalloc reads as `const char *malloc_conf`.
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
 #[repr(transparent)]
 struct JemallocConf(*const std::ffi::c_char);
 
 // SAFETY: the pointer is to a string literal, immutable for the whole run.
-#[cfg(target_os = "linux")]
+#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
 unsafe impl Sync for JemallocConf {}
 
 use std::process::ExitCode;
@@ -142,11 +144,12 @@ fn usage_error(e: clap::Error) -> ExitCode {
 
 /// Mesa's Vulkan drivers print "XDG_RUNTIME_DIR is invalid or not set" when
 /// that variable is missing (headless servers, containers). Where it is, this
-/// points it at `$TMPDIR/allfocus-runtime-UID`, a 0700 directory of the user's
+/// points it at `$TMPDIR/allfocus-xdg-UID`, a 0700 directory of the user's
 /// own, so that stderr carries only allfocus's own lines. The directory is
 /// kept: one per user, however many runs (a directory per run was left behind
 /// by every run that was killed). One that someone else made, or that is a
-/// link or open to others, is not used.
+/// link or open to others, is not used. (Linux only: Mesa's Vulkan drivers
+/// are what prints the warning.)
 #[cfg(target_os = "linux")]
 fn ensure_runtime_dir() {
     use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
@@ -155,7 +158,7 @@ fn ensure_runtime_dir() {
     }
     // SAFETY: getuid has no preconditions and cannot fail.
     let uid = unsafe { libc::getuid() };
-    let dir = std::env::temp_dir().join(format!("allfocus-runtime-{uid}"));
+    let dir = std::env::temp_dir().join(format!("allfocus-xdg-{uid}"));
     let _ = std::fs::DirBuilder::new().mode(0o700).create(&dir);
     let Ok(meta) = std::fs::symlink_metadata(&dir) else {
         return;

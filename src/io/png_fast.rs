@@ -75,6 +75,7 @@ pub(super) fn decode_with(bytes: &[u8], scratch: &mut Scratch, reuse: Vec<u8>) -
     let mut out = if reuse.capacity() >= len {
         reuse
     } else {
+        drop(reuse);
         vec![0; len]
     };
     out.resize(len, 0);
