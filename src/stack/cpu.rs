@@ -47,16 +47,14 @@ use crate::simd::{simd_level, Simd};
 
 /// Frames processed together at most; the engine holds two batches of
 /// frames (one being filled, one being processed), which bounds its frame
-/// memory. 10 divides every sweep of paper B's system (N = 30·FRAME), so no
-/// sweep ends on a part batch, which costs a whole state pass for fewer
-/// frames (the 512², a = 2 bench: +3 % over 8, the median of 8 paired runs).
-pub const BATCH: usize = 10;
+/// memory. (10, which divides every N = 30·FRAME, measured +3 % at 512² and
+/// 4–31 % slower at 1024².)
+pub const BATCH: usize = 8;
 
 /// The bytes the two batches' frame copies may take: large frames come in
-/// smaller batches (at least one frame each). 2048² grey comes 8 frames at
-/// a time (67 MB; batches of 10 ran 5 % slower there, its batch no longer
-/// in cache); a 3-megapixel RGB frame (16 MB copied: luma and packed
-/// pixels) comes two at a time, 63 rather than 314 MB.
+/// smaller batches (at least one frame each). 2048² grey keeps whole
+/// batches; a 3-megapixel RGB frame (16 MB copied: luma and packed pixels)
+/// comes two at a time, 63 rather than 250 MB.
 const BATCHES_BYTES: usize = 72 << 20;
 
 /// Frames per batch for copies of `slot_bytes` each.
@@ -1667,8 +1665,8 @@ mod tests {
         BATCHES_BYTES_SET.with(|b| b.set(None));
         assert_eq!(frames_per_batch(1 << 30), 1);
         assert_eq!(frames_per_batch(1), BATCH);
-        // 2048² grey comes 8 at a time, a 3-megapixel RGB frame 2.
-        assert_eq!(frames_per_batch(2050 * 2048), 8);
+        // 2048² grey keeps whole batches; a 3-megapixel RGB frame does not.
+        assert_eq!(frames_per_batch(2050 * 2048), BATCH);
         assert_eq!(frames_per_batch(2050 * 1536 + 2048 * 1536 * 4), 2);
     }
 
