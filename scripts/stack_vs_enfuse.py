@@ -5,11 +5,14 @@
 
 Each round runs enfuse once on STACK's frame_*.png, then every BIN three
 times (`BIN stack STACK --out TMP --backend cpu ARGS`; each 'BIN [ARGS]'
-is split like a shell command line); prints enfuse's
+is split like a shell command line); with PAUSE=S in the environment each
+run follows S seconds of idling (a lone run, as a user makes it, rather than
+back-to-back ones whose memory is still warm); prints enfuse's
 median and each build's median with its ratio to enfuse. Interleaving them
 keeps the shared machine's load out of the ratios. Needs enfuse.
 """
 import glob
+import os
 import shlex
 import shutil
 import statistics
@@ -24,7 +27,11 @@ if not frames:
     sys.exit(f"no frame_*.png in {stack}")
 
 
+pause = float(os.environ.get("PAUSE", "0"))
+
+
 def run(cmd):
+    time.sleep(pause)
     t = time.perf_counter()
     subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
     return time.perf_counter() - t

@@ -6,23 +6,24 @@
 
 mod cli;
 
-/// The command-line tool allocates through jemalloc with transparent huge
-/// pages (x86-64 Linux only: jemalloc is built for the build machine's page
-/// size, and arm64 kernels run 4, 16 or 64 KiB pages; the library leaves the
-/// allocator to its embedder).
-/// A `stack` process touches about 25 MB once: the stacker's state, the
-/// batches, the decoded frames and the outputs. In 4 KiB pages that is some
-/// 5800 page faults, each of them a trap, a page allocation and a cgroup
-/// charge, and a fifth of the process's CPU time (`perf record`); jemalloc
-/// carves its allocations out of 2 MiB-aligned extents that it advises
-/// `MADV_HUGEPAGE`, so the kernel maps them in 2 MiB pages: 1700–2200 faults,
-/// and fewer TLB misses in the sweep kernels (docs/performance.md). glibc's
-/// `malloc` maps each allocation above 128 KiB on its own, unaligned, so
-/// advising them does not help. One arena (`narenas:1`) rather than one per
-/// thread keeps the huge pages few (peak RSS 37 against 47 MB on a 30 × 512²
-/// stack); the process allocates little but large buffers, so the arena's
-/// lock is not contended. `_RJEM_MALLOC_CONF=thp:never` turns the huge pages
-/// off at run time.
+/// The command-line tool allocates through jemalloc (x86-64 Linux only:
+/// jemalloc is built for the build machine's page size, and arm64 kernels
+/// run 4, 16 or 64 KiB pages; the library leaves the allocator to its
+/// embedder). A `stack` process allocates a few large buffers (the stacker's
+/// state, its batches, the decoded frames, the outputs) and frees some of
+/// them along the way: glibc's `malloc` maps each allocation above 128 KiB on
+/// its own and unmaps it when freed, and every unmap of touched memory stops
+/// both cores for a TLB flush, the next allocation faulting fresh pages in
+/// again; jemalloc keeps freed extents for reuse. A single `stack` of 30 ×
+/// 512² frames after an idle moment: 43 ms with glibc, 35 ms with jemalloc
+/// (docs/performance.md). Transparent huge pages are left to the system's
+/// setting (`thp:default`): forced on (`thp:always`) they halved the page
+/// faults and sped up back-to-back runs, but on a VM whose host reclaims free
+/// 2 MiB blocks each huge page then faulted in in 8 ms, and a lone run took
+/// 76 ms. One arena (`narenas:1`) rather than one per thread keeps the
+/// footprint small; the process allocates little, so the arena's lock is not
+/// contended. `_RJEM_MALLOC_CONF` overrides these options at run time
+/// (`thp:always` for long runs: `bench`, `batch`, `live`).
 #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
 #[global_allocator]
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
@@ -31,8 +32,7 @@ static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 /// environment's `_RJEM_MALLOC_CONF` is read after it and overrides it).
 #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
 #[export_name = "_rjem_malloc_conf"]
-static JEMALLOC_CONF: JemallocConf =
-    JemallocConf(c"thp:always,metadata_thp:auto,narenas:1".as_ptr());
+static JEMALLOC_CONF: JemallocConf = JemallocConf(c"narenas:1".as_ptr());
 
 /// A C string pointer jemalloc reads as `const char *malloc_conf`.
 #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
