@@ -8,7 +8,9 @@ separated by `|`, e.g. `target/release/allfocus;_RJEM_MALLOC_CONF=thp:never`
 (the same build with the huge pages off). Runs `BIN stack STACK --out TMP
 --backend cpu` (plus the words of $EXTRA, e.g. EXTRA="--area-radius 2") for
 every variant in turn, ROUNDS times, so that the load of the shared machine
-weighs on all alike, and prints for each the median, quartiles and minimum
+weighs on all alike (with PAUSE=S in the environment, each run follows S
+seconds of idling: a lone run, as a user makes it, rather than back-to-back
+ones whose memory is still warm), and prints for each the median, quartiles and minimum
 wall time (process spawn included, about 1 ms here) and the median CPU time
 (user + system, from wait4). STACK is anything `allfocus stack` takes: a
 folder of frames or an `allfocus simulate` folder.
@@ -23,6 +25,7 @@ import time
 
 stack, rounds, variants = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 extra = os.environ.get("EXTRA", "").split()
+pause = float(os.environ.get("PAUSE", "0"))
 # By position, so that the same variant may be given twice (an A/A run).
 wall = [[] for _ in variants]
 cpu = [[] for _ in variants]
@@ -36,6 +39,7 @@ with tempfile.TemporaryDirectory() as tmp:
                 key, value = kv.split("=", 1)
                 env[key] = value
             shutil.rmtree(out, ignore_errors=True)
+            time.sleep(pause)
             t = time.perf_counter()
             p = subprocess.Popen([binary, "stack", stack, "--out", out, "--backend", "cpu"] + extra,
                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -22,6 +22,7 @@
 //! ```
 
 pub mod acquire;
+mod buf;
 pub mod control;
 pub mod error;
 pub mod eval;

@@ -24,23 +24,23 @@ mod cli;
 /// footprint small; the process allocates little, so the arena's lock is not
 /// contended. `_RJEM_MALLOC_CONF` overrides these options at run time
 /// (`thp:always` for long runs: `bench`, `batch`, `live`).
-#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+#[cfg(all(feature = "jemalloc", target_os = "linux", target_arch = "x86_64"))]
 #[global_allocator]
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 /// jemalloc's compiled-in options (`malloc_conf`, read before `main`; the
 /// environment's `_RJEM_MALLOC_CONF` is read after it and overrides it).
-#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+#[cfg(all(feature = "jemalloc", target_os = "linux", target_arch = "x86_64"))]
 #[export_name = "_rjem_malloc_conf"]
 static JEMALLOC_CONF: JemallocConf = JemallocConf(c"narenas:1".as_ptr());
 
 /// A C string pointer jemalloc reads as `const char *malloc_conf`.
-#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+#[cfg(all(feature = "jemalloc", target_os = "linux", target_arch = "x86_64"))]
 #[repr(transparent)]
 struct JemallocConf(*const std::ffi::c_char);
 
 // SAFETY: the pointer is to a string literal, immutable for the whole run.
-#[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+#[cfg(all(feature = "jemalloc", target_os = "linux", target_arch = "x86_64"))]
 unsafe impl Sync for JemallocConf {}
 
 use std::process::ExitCode;

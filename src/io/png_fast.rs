@@ -69,16 +69,8 @@ pub(super) fn decode_with(bytes: &[u8], scratch: &mut Scratch, reuse: Vec<u8>) -
     png.inflate(scratch)?;
     let row_bytes = png.width * png.bpp;
     // Every byte is written by `unfilter`: the old contents do not matter.
-    // A buffer too small is replaced by a zeroed allocation, which fresh
-    // pages give without a pass of their own (`resize` would write the zeros).
-    let len = row_bytes * png.height;
-    let mut out = if reuse.capacity() >= len {
-        reuse
-    } else {
-        drop(reuse);
-        vec![0; len]
-    };
-    out.resize(len, 0);
+    let mut out = reuse;
+    crate::buf::resize_zeroed(&mut out, row_bytes * png.height, 0);
     unfilter(
         &scratch.raw,
         &mut out,
@@ -226,7 +218,7 @@ impl<'a> Parsed<'a> {
         let len = self.height * (1 + self.width * self.bpp);
         // libdeflate writes every byte it reports; the rest is checked below.
         // The slack after the rows is for the wavefront's loads.
-        raw.resize(len + SLACK, 0);
+        crate::buf::resize_zeroed(raw, len + SLACK, 0);
         let filled = scratch
             .inflater
             .get_or_insert_with(libdeflater::Decompressor::new)

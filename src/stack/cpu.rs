@@ -1161,19 +1161,13 @@ impl<P: Pix> Outputs<P> {
     /// then takes its page faults in parallel, rather than this thread
     /// zeroing 16 bytes a pixel alone (1 ms at 512²).
     fn resize(&mut self, n: usize) {
-        fn size<T: Clone>(v: &mut Vec<T>, n: usize, zero: T) {
-            if v.capacity() < n {
-                *v = vec![zero; n];
-            } else {
-                v.resize(n, zero);
-            }
-        }
-        size(&mut self.index, n, 0);
-        size(&mut self.height, n, 0);
-        size(&mut self.peak, n, 0);
-        size(&mut self.depth, n, 0.0);
-        size(&mut self.confidence, n, 0.0);
-        size(&mut self.aif, n, P::default());
+        use crate::buf::resize_zeroed;
+        resize_zeroed(&mut self.index, n, 0);
+        resize_zeroed(&mut self.height, n, 0);
+        resize_zeroed(&mut self.peak, n, 0);
+        resize_zeroed(&mut self.depth, n, 0.0);
+        resize_zeroed(&mut self.confidence, n, 0.0);
+        resize_zeroed(&mut self.aif, n, P::default());
     }
     fn split(&mut self) -> OutputsMut<'_, P> {
         OutputsMut {
