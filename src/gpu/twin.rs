@@ -696,12 +696,7 @@ mod tests {
             for order in [&up, &partial, &down, &partial, &shuffled] {
                 let want = run(&mut CpuStacker::new(&config), &fr, order);
                 let got = run(&mut twin, &fr, order);
-                assert_eq!(got.index, want.index, "case {i} order {order:?}");
-                assert_eq!(got.peak, want.peak, "case {i}");
-                assert_eq!(got.aif, want.aif, "case {i}");
-                assert_eq!(got.height_map, want.height_map, "case {i}");
-                assert_eq!(got.depth_um, want.depth_um, "case {i}");
-                assert_eq!(got.confidence, want.confidence, "case {i}");
+                crate::stack::assert_same(&got, &want, &format!("case {i} order {order:?}"));
             }
         }
     }

@@ -1529,7 +1529,7 @@ mod tests {
 
     use super::{frames_per_batch, BATCH, BLOCK};
     use crate::frame::{Frame, PixelFormat, Pixels};
-    use crate::stack::{reference::stack_reference, Backend, StackConfig, StackResult, Stacker};
+    use crate::stack::{assert_same, reference::stack_reference, Backend, StackConfig, Stacker};
 
     thread_local! {
         /// Batches this thread handed to a running job.
@@ -1602,18 +1602,6 @@ mod tests {
             assert_eq!(handoffs, 2, "a = {a}");
             assert_same(&got, &want, &format!("a = {a}"));
         }
-    }
-
-    /// Every output of `got` equals `want`'s. (The neighbours and the running
-    /// sum behind depth and confidence see every frame once, in order: a
-    /// batch lost, repeated or reordered changes those.)
-    fn assert_same(got: &StackResult, want: &StackResult, tag: &str) {
-        assert_eq!(got.index, want.index, "{tag}");
-        assert_eq!(got.aif, want.aif, "{tag}");
-        assert_eq!(got.height_map, want.height_map, "{tag}");
-        assert_eq!(got.peak, want.peak, "{tag}");
-        assert_eq!(got.depth_um, want.depth_um, "{tag}");
-        assert_eq!(got.confidence, want.confidence, "{tag}");
     }
 
     #[test]

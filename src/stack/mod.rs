@@ -537,3 +537,17 @@ impl Stacker {
         self.last_plane = None;
     }
 }
+
+/// Asserts that every output of `got` equals `want`'s, for the engines' unit
+/// tests. (The neighbours and the running sum behind depth and confidence see
+/// every frame once, in order: a batch lost, repeated or reordered changes
+/// those.)
+#[cfg(test)]
+pub(crate) fn assert_same(got: &StackResult, want: &StackResult, tag: &str) {
+    assert_eq!(got.index, want.index, "{tag}");
+    assert_eq!(got.aif, want.aif, "{tag}");
+    assert_eq!(got.height_map, want.height_map, "{tag}");
+    assert_eq!(got.peak, want.peak, "{tag}");
+    assert_eq!(got.depth_um, want.depth_um, "{tag}");
+    assert_eq!(got.confidence, want.confidence, "{tag}");
+}
