@@ -4,8 +4,9 @@
 //! list order), from a directory, or from one multi-page TIFF:
 //! - a directory contributes its files whose extension is one of
 //!   [`IMAGE_EXTENSIONS`] (`png`, `jpg`, `jpeg`, `tif`, `tiff`, any case; these
-//!   are the formats this build decodes), in natural order of their names
-//!   (`img2` before `img10`, [`natural_cmp`]); hidden files (`.name`) and
+//!   are the formats this build decodes) that form its numbered series
+//!   ([`discover`]: `img1 … img30`, ordered by number; strays such as a
+//!   reference image are skipped and reported); hidden files (`.name`) and
 //!   sub-directories are skipped, and a directory without images is an error;
 //! - a single TIFF input with several pages is a stack, one page per plane.
 //!   A multi-page TIFF among other inputs is an error rather than silently
@@ -52,7 +53,10 @@ use tiff::{ColorType as TiffColor, TiffError};
 use crate::error::{Error, Result};
 use crate::frame::{Frame, FrameView, PixelSlice, Pixels};
 
+mod discover;
 mod png_fast;
+
+pub use discover::{discover, DiscoverOptions, Discovery};
 
 /// File extensions (lower case) a directory listing takes as images.
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "tif", "tiff"];
@@ -72,7 +76,8 @@ pub fn natural_cmp(a: &str, b: &str) -> Ordering {
     natord::compare_ignore_case(a, b).then_with(|| a.cmp(b))
 }
 
-/// The image files of `dir` (see the module doc), in natural order of names.
+/// Every image file of `dir`, in natural order of names (what [`discover`]
+/// takes with [`DiscoverOptions::all_files`]).
 /// A directory without any is an [`Error::Decode`] naming it.
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut files: Vec<(String, PathBuf)> = Vec::new();
@@ -379,6 +384,8 @@ pub struct FrameSource {
     failed: bool,
     /// Pixel buffers of frames handed back ([`FrameSource::recycle`]).
     spare: Arc<Mutex<Vec<Vec<u8>>>>,
+    /// What each folder input held ([`FrameSource::discoveries`]).
+    discoveries: Vec<Discovery>,
 }
 
 impl FrameSource {
@@ -387,12 +394,23 @@ impl FrameSource {
     /// paths and empty directories fail here; decoding errors come from the
     /// iterator.
     pub fn open<P: AsRef<Path>>(inputs: &[P]) -> Result<Self> {
+        Self::open_with(inputs, &DiscoverOptions::default())
+    }
+
+    /// [`FrameSource::open`], with a folder's planes chosen by `discovery`
+    /// ([`discover`]: its numbered series, strays skipped). What was found
+    /// in each folder is kept for the caller's warnings
+    /// ([`FrameSource::discoveries`]).
+    pub fn open_with<P: AsRef<Path>>(inputs: &[P], discovery: &DiscoverOptions) -> Result<Self> {
         let mut files = Vec::new();
+        let mut found = Vec::new();
         for input in inputs {
             let input = input.as_ref();
             let meta = fs::metadata(input).map_err(|e| Error::io(input, e))?;
             if meta.is_dir() {
-                files.extend(list_images(input)?);
+                let d = discover(input, discovery)?;
+                files.extend(d.files.iter().cloned());
+                found.push(d);
             } else {
                 files.push(input.to_path_buf());
             }
@@ -403,14 +421,14 @@ impl FrameSource {
         if files.len() == 1 && file_is_tiff(&files[0])? {
             let pages = tiff_page_count(&files[0])?;
             if pages > 1 {
-                return Ok(Self::with_kind(Kind::Pages(None), files, pages));
+                return Ok(Self::with_kind(Kind::Pages(None), files, pages, found));
             }
         }
         let len = files.len();
-        Ok(Self::with_kind(Kind::Files, files, len))
+        Ok(Self::with_kind(Kind::Files, files, len, found))
     }
 
-    fn with_kind(kind: Kind, inputs: Vec<PathBuf>, len: usize) -> Self {
+    fn with_kind(kind: Kind, inputs: Vec<PathBuf>, len: usize, found: Vec<Discovery>) -> Self {
         let (decoded_tx, decoded_rx) = crossbeam_channel::unbounded();
         FrameSource {
             kind,
@@ -425,7 +443,14 @@ impl FrameSource {
             cancelled: Arc::new(AtomicBool::new(false)),
             failed: false,
             spare: Arc::default(),
+            discoveries: found,
         }
+    }
+
+    /// What [`discover`] found in each folder input, in input order (empty
+    /// when only files were given).
+    pub fn discoveries(&self) -> &[Discovery] {
+        &self.discoveries
     }
 
     /// Sets how many frames are decoded ahead at most (at least 1).

@@ -239,7 +239,7 @@ fn good_and_bad_stacks_are_each_recorded() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "name,input,output,status,planes,width,height,decode_s,compute_s,encode_s,total_s,error"
+        "name,input,output,status,planes,width,height,decode_s,compute_s,encode_s,total_s,error,skipped"
     );
     assert_eq!(lines.clone().count(), 5);
     assert!(lines.any(|l| l.starts_with("good,") && l.contains(",ok,5,32,24,")));
@@ -625,4 +625,37 @@ fn manifests_list_stacks_explicitly() {
     assert_eq!(status(&r["c"]), "ok");
     assert_eq!(status(&r["missing"]), "failed");
     assert!(out.join("first/aif.png").is_file());
+}
+
+/// Each stack's folder is read as a numbered series, as `stack` reads it:
+/// a stray reference image is skipped and named in the report.
+#[test]
+fn batch_skips_strays_per_stack_and_reports_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("exp");
+    write_stack(&root.join("a"), 4, 40, 24, 1);
+    write_stack(&root.join("b"), 4, 40, 24, 2);
+    fs::copy(root.join("a/f0.png"), root.join("a/reference.png")).unwrap();
+    let out = tmp.path().join("res");
+    let o = allfocus(&["batch", s(&root), "--out", s(&out)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = rows(&report(&out.join("batch.json")));
+    assert_eq!(r["a"]["planes"], 4);
+    assert_eq!(r["a"]["skipped"].as_array().unwrap().len(), 1);
+    assert!(r["a"]["skipped"][0]
+        .as_str()
+        .unwrap()
+        .ends_with("reference.png"));
+    assert!(r["b"]["skipped"].as_array().unwrap().is_empty());
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("a: skipped 1 file") && stdout.contains("reference.png"),
+        "{stdout}"
+    );
+    let csv = fs::read_to_string(out.join("batch.csv")).unwrap();
+    assert!(
+        csv.lines()
+            .any(|l| l.starts_with("a,") && l.ends_with(",reference.png")),
+        "{csv}"
+    );
 }

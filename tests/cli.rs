@@ -750,3 +750,104 @@ fn simulate_then_stack_then_eval() {
     let o = allfocus(&["simulate", "--scene", "nope", "--out", path_str(&sim)]);
     assert!(!o.status.success());
 }
+
+/// A folder's numbered series is the stack: a stray reference image and a
+/// thumbnail are skipped with a warning, `--all-files` takes them, two
+/// series are an error unless `--series` picks one, gaps warn and `--strict`
+/// fails on them.
+#[test]
+fn folder_inputs_are_read_as_a_numbered_series() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("frames");
+    write_frames(&dir, PixelFormat::Gray8);
+    write_png(dir.join("sAIF.png"), &frame(0, PixelFormat::Gray8)).unwrap();
+    write_png(dir.join("thumb.png"), &frame(1, PixelFormat::Gray8)).unwrap();
+    let out = tmp.path().join("out");
+    let o = allfocus(&["stack", path_str(&dir), "--out", path_str(&out)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("warning:") && err.contains("sAIF.png") && err.contains("thumb.png"),
+        "{err}"
+    );
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("5 planes: s8.png … s12.png"), "{stdout}");
+    let s = summary(&out);
+    assert_eq!(s["planes"], 5);
+    let planes = s["plane_files"].as_array().unwrap();
+    assert_eq!(planes.len(), 5);
+    for (k, p) in planes.iter().enumerate() {
+        assert_eq!(p["plane"], k);
+        assert!(p["file"]
+            .as_str()
+            .unwrap()
+            .ends_with(&format!("s{}.png", k + 8)));
+    }
+    assert_eq!(s["skipped"].as_array().unwrap().len(), 2);
+    assert_eq!(s["series"][0], "s#.png");
+    check_outputs(&out, "aif.png", PixelFormat::Gray8, |b| b);
+
+    let all = tmp.path().join("all");
+    let o = allfocus(&[
+        "stack",
+        path_str(&dir),
+        "--all-files",
+        "--out",
+        path_str(&all),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&all)["planes"], 7);
+
+    // A second series of the same size: an error naming both.
+    for k in 0..N {
+        write_png(
+            dir.join(format!("t{}.png", k + 1)),
+            &frame(k, PixelFormat::Gray8),
+        )
+        .unwrap();
+    }
+    let two = tmp.path().join("two");
+    assert_fails(
+        "two series",
+        &["stack", path_str(&dir), "--out", path_str(&two)],
+        &two,
+    );
+    let o = allfocus(&[
+        "stack",
+        path_str(&dir),
+        "--series",
+        "t",
+        "--out",
+        path_str(&two),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&two)["series"][0], "t#.png");
+
+    // A gap: a warning, and with --strict an error.
+    fs::remove_file(dir.join("t3.png")).unwrap();
+    let gap = tmp.path().join("gap");
+    let o = allfocus(&[
+        "stack",
+        path_str(&dir),
+        "--series",
+        "t",
+        "--out",
+        path_str(&gap),
+    ]);
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("missing: 3"));
+    let strict = tmp.path().join("strict");
+    assert_fails(
+        "gap with --strict",
+        &[
+            "stack",
+            path_str(&dir),
+            "--series",
+            "t",
+            "--strict",
+            "--out",
+            path_str(&strict),
+        ],
+        &strict,
+    );
+}

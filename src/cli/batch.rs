@@ -114,7 +114,7 @@ pub fn run(args: BatchArgs) -> Result<()> {
     };
     let ctx = Ctx {
         out: &args.out,
-        opts,
+        opts: opts.clone(),
         resume: args.resume,
         pool: &pool,
         pipeline: Pipeline {
@@ -124,6 +124,7 @@ pub fn run(args: BatchArgs) -> Result<()> {
             backend_reason: Some(&engine.reason),
             serial_encode: true,
             sync: true,
+            announce: false,
         },
     };
     let rows = run_stacks(&stacks, &ctx, jobs, &stop);
@@ -393,6 +394,7 @@ fn run_one(spec: &StackSpec, ctx: &Ctx) -> Row {
             row.compute_s = Some(s.timings.compute_s);
             row.encode_s = Some(s.timings.encode_s);
             row.total_s = Some(s.timings.total_s);
+            row.skipped = s.skipped.clone();
             ctx.pool.put(done.into_parts());
         }
         Err(e) => {
@@ -515,5 +517,14 @@ fn print_table(r: &BatchReport) {
         for row in r.stacks.iter().filter(|x| x.status == Status::Failed) {
             say!("  {}: {}", row.name, row.error.as_deref().unwrap_or(""));
         }
+    }
+    for row in r.stacks.iter().filter(|x| !x.skipped.is_empty()) {
+        say!(
+            "{}: skipped {} file{} not in its numbered series: {}",
+            row.name,
+            row.skipped.len(),
+            if row.skipped.len() == 1 { "" } else { "s" },
+            row.skipped_names().join(", ")
+        );
     }
 }

@@ -59,6 +59,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         measure: Default::default(),
         swing_um: Some(truth.swing_um as f32),
         descending: truth.direction == sim::Direction::Down,
+        discovery: Default::default(),
     };
     let done = stack_to_dir(&frames, out, &opts)?;
     let r = &done.result;

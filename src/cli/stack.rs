@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use allfocus::focus::FocusMeasure;
-use allfocus::io::{self, FrameSource, Staged};
+use allfocus::io::{self, DiscoverOptions, FrameSource, Staged};
 use allfocus::{
     Backend, Error, FocusParams, Frame, FrameView, PixelFormat, PixelSlice, StackConfig,
     StackResult, Stacker,
@@ -64,6 +64,19 @@ pub struct StackFlags {
     /// The first input is the top plane (k = N−1), as in a down-sweep.
     #[arg(long)]
     pub descending: bool,
+    /// A folder's every image is a plane (natural name order), not only its
+    /// numbered series (`img1 … img30`; other images are skipped with a
+    /// warning).
+    #[arg(long)]
+    pub all_files: bool,
+    /// The numbered series to take from a folder that holds several (e.g.
+    /// two channels): the part of the names before the number.
+    #[arg(long, value_name = "PREFIX")]
+    pub series: Option<String>,
+    /// Gaps in a folder's numbering (1..30 without 17) are an error, not a
+    /// warning.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 impl StackFlags {
@@ -77,12 +90,17 @@ impl StackFlags {
             measure: self.measure,
             swing_um: self.swing,
             descending: self.descending,
+            discovery: DiscoverOptions {
+                all_files: self.all_files,
+                series: self.series.clone(),
+                strict: self.strict,
+            },
         }
     }
 }
 
 /// How to stack, shared by `stack` and `demo`.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct StackOptions {
     pub backend: Backend,
     pub focus: FocusParams,
@@ -90,6 +108,8 @@ pub struct StackOptions {
     /// SWING in µm; `None` = 1 µm per plane.
     pub swing_um: Option<f32>,
     pub descending: bool,
+    /// Which images of a folder input are its planes.
+    pub discovery: DiscoverOptions,
 }
 
 #[derive(Debug, Serialize)]
@@ -132,8 +152,21 @@ pub struct Summary {
     pub timings: Timings,
     /// The input files, in input order (one entry for a multi-page TIFF).
     pub inputs: Vec<String>,
+    /// Every plane k (0 … N−1) and the file (or `FILE page P`) it came from.
+    pub plane_files: Vec<PlaneFile>,
+    /// Images of folder inputs left out: not in the folder's numbered series.
+    pub skipped: Vec<String>,
+    /// The numbered series of each folder input, `PREFIX#SUFFIX`.
+    pub series: Vec<String>,
     /// The files written, relative to the output directory.
     pub outputs: Vec<String>,
+}
+
+/// One plane of `summary.json`'s `plane_files`.
+#[derive(Debug, Serialize)]
+pub struct PlaneFile {
+    pub plane: usize,
+    pub file: String,
 }
 
 /// What a successful run produced.
@@ -278,12 +311,17 @@ pub struct Pipeline<'a> {
     /// ([`io::commit_staged`]): `batch` does, since `--resume` trusts
     /// completed outputs; a single `stack`, like other image tools, does not.
     pub sync: bool,
+    /// Prints the discovery's warnings (skipped files, gaps) and the
+    /// `N planes: first … last` line as soon as the inputs are
+    /// listed (`stack`); `batch` reports them in its report instead.
+    pub announce: bool,
 }
 
 /// Stacks `inputs` and writes every output into `out`.
 pub fn stack_to_dir(inputs: &[PathBuf], out: &Path, opts: &StackOptions) -> Result<Stacked> {
     let pipeline = Pipeline {
         progress: true,
+        announce: true,
         ..Pipeline::default()
     };
     stack_to_dir_with(inputs, out, opts, &pipeline)
@@ -298,11 +336,28 @@ pub fn stack_to_dir_with(
 ) -> Result<Stacked> {
     let start = Instant::now();
     check_options(opts, out)?;
-    let mut source = FrameSource::open(inputs)?;
+    let mut source = FrameSource::open_with(inputs, &opts.discovery)?;
     if let Some(window) = pipeline.window {
         source = source.with_window(window);
     }
     let n = source.len();
+    let labels: Vec<String> = (0..n).map(|i| source.label(i)).collect();
+    let plane_of = |i: usize| if opts.descending { n - 1 - i } else { i };
+    if pipeline.announce {
+        announce(&source, &labels);
+    }
+    let mut plane_files: Vec<PlaneFile> = labels
+        .iter()
+        .enumerate()
+        .map(|(i, label)| PlaneFile {
+            plane: plane_of(i),
+            file: label.clone(),
+        })
+        .collect();
+    plane_files.sort_by_key(|p| p.plane);
+    for p in &plane_files {
+        log::info!("plane {}: {}", p.plane, p.file);
+    }
     // Outputs beside the inputs would become frames of the next run.
     if let Ok(o) = out.canonicalize() {
         // Each folder once: a stack's frames mostly share one.
@@ -324,9 +379,7 @@ pub fn stack_to_dir_with(
             );
         }
     }
-    let labels: Vec<String> = (0..n).map(|i| source.label(i)).collect();
     let swing_um = opts.swing_um.unwrap_or(n as f32);
-    let plane_of = |i: usize| if opts.descending { n - 1 - i } else { i };
 
     let mut decode = Duration::ZERO;
     let mut compute = Duration::ZERO;
@@ -429,6 +482,13 @@ pub fn stack_to_dir_with(
                 .iter()
                 .map(|p| p.display().to_string())
                 .collect(),
+            plane_files,
+            skipped: skipped_files(&source),
+            series: source
+                .discoveries()
+                .iter()
+                .filter_map(|d| d.pattern())
+                .collect(),
             outputs: staged
                 .iter()
                 .map(|s| file_name(s.path()))
@@ -451,6 +511,45 @@ pub fn stack_to_dir_with(
                 let _ = fs::remove_dir(out);
             }
             Err(e.into())
+        }
+    }
+}
+
+/// The images of folder inputs that discovery left out.
+pub fn skipped_files(source: &FrameSource) -> Vec<String> {
+    source
+        .discoveries()
+        .iter()
+        .flat_map(|d| d.skipped.iter().map(|p| p.display().to_string()))
+        .collect()
+}
+
+/// The discovery's warnings (on stderr) and `N planes: first … last` (input
+/// order, on stdout), so that a wrong count shows at once.
+fn announce(source: &FrameSource, labels: &[String]) {
+    for d in source.discoveries() {
+        for w in [d.skipped_warning(), d.gap_warning()].into_iter().flatten() {
+            eprintln!("warning: {w}");
+        }
+    }
+    let short = |l: &String| {
+        Path::new(l)
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_else(|| l.clone())
+    };
+    match labels {
+        [] => {}
+        [only] => say!("1 plane: {}", short(only)),
+        [first, .., last] => {
+            let name = |l: &String| {
+                if source.is_multipage() {
+                    l.clone()
+                } else {
+                    short(l)
+                }
+            };
+            say!("{} planes: {} … {}", labels.len(), name(first), name(last))
         }
     }
 }

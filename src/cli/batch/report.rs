@@ -52,9 +52,25 @@ pub struct Row {
     /// The stack's whole time in this run, setup and listing included.
     pub total_s: Option<f64>,
     pub error: Option<String>,
+    /// Images of the stack's folder left out: not in its numbered series.
+    #[serde(default)]
+    pub skipped: Vec<String>,
 }
 
 impl Row {
+    /// The file names (without folders) of the stack's skipped images.
+    pub fn skipped_names(&self) -> Vec<String> {
+        self.skipped
+            .iter()
+            .map(|p| {
+                Path::new(p)
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            })
+            .collect()
+    }
+
     /// A row with only the names and a status.
     pub fn new(name: &str, input: &Path, output: &Path, status: Status) -> Row {
         Row {
@@ -70,6 +86,7 @@ impl Row {
             encode_s: None,
             total_s: None,
             error: None,
+            skipped: Vec::new(),
         }
     }
 }
@@ -181,7 +198,7 @@ pub fn write_report(dir: &Path, stem: &str, report: &BatchReport) -> Result<[Pat
 
 /// The CSV columns, in order.
 pub const CSV_HEADER: &str =
-    "name,input,output,status,planes,width,height,decode_s,compute_s,encode_s,total_s,error";
+    "name,input,output,status,planes,width,height,decode_s,compute_s,encode_s,total_s,error,skipped";
 
 /// RFC 4180 CSV: a header, then one line per row; fields holding a comma,
 /// quote or line break are quoted, quotes doubled; nulls are empty.
@@ -215,6 +232,8 @@ pub fn to_csv(rows: &[Row]) -> String {
             secs(r.encode_s),
             secs(r.total_s),
             field(r.error.as_deref().unwrap_or("")),
+            // The skipped files' names, `;`-separated.
+            field(&r.skipped_names().join(";")),
         ];
         out.push_str(&cells.join(","));
         out.push_str("\r\n");

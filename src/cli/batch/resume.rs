@@ -39,7 +39,7 @@ pub fn up_to_date(spec: &StackSpec, out: &Path, opts: &StackOptions) -> Option<P
     if !same {
         return None;
     }
-    let source = FrameSource::open(&spec.inputs).ok()?;
+    let source = FrameSource::open_with(&spec.inputs, &opts.discovery).ok()?;
     let recorded = v["inputs"].as_array()?;
     if source.len() != planes || recorded.len() != source.inputs().len() {
         return None;
