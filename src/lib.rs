@@ -22,6 +22,7 @@
 //! ```
 
 pub mod acquire;
+pub mod align;
 mod buf;
 pub mod control;
 pub mod error;

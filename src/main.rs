@@ -65,6 +65,8 @@ struct Cli {
 enum Command {
     /// Stack one sweep into aif, height, index, depth, confidence and summary.json.
     Stack(cli::stack::StackArgs),
+    /// Align frames to a reference plane (focus breathing, drift, rotation): aligned frames and align.json.
+    Align(cli::align::AlignArgs),
     /// Stack many sweeps (sub-folders, multi-page TIFFs or a manifest) in parallel; resumable, shardable.
     Batch(cli::batch::BatchArgs),
     /// Measure steady-state sweep throughput per backend on synthetic frames.
@@ -107,6 +109,7 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Command::Stack(args) => cli::stack::run(args),
+        Command::Align(args) => cli::align::run(args),
         Command::Batch(args) => cli::batch::run(args),
         Command::Bench(args) => cli::bench::run(args),
         Command::Info(args) => cli::info::run(args),

@@ -851,3 +851,132 @@ fn folder_inputs_are_read_as_a_numbered_series() {
         &strict,
     );
 }
+
+fn eval_json(sim: &Path, res: &Path) -> Value {
+    let o = allfocus(&[
+        "eval",
+        "--truth",
+        path_str(sim),
+        "--result",
+        path_str(res),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// A simulated stack that breathes, drifts and turns: `--align auto` (the
+/// default) estimates and warps, recovers the known motion, and beats the
+/// unaligned AIF; a still stack gives `--align none`'s bytes; `align`
+/// writes the aligned frames and align.json.
+#[test]
+fn alignment_recovers_known_motion_and_leaves_still_stacks_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = |name: &str, motion: &[&str]| {
+        let dir = tmp.path().join(name);
+        let mut args = vec![
+            "simulate", "--scene", "surface", "--size", "256x192", "--frame", "1", "--seed", "7",
+        ];
+        args.extend_from_slice(motion);
+        args.extend_from_slice(&["--out", path_str(&dir)]);
+        let o = allfocus(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        dir
+    };
+    let stack = |input: &Path, out: &str, extra: &[&str]| {
+        let out = tmp.path().join(out);
+        let mut args = vec!["stack", path_str(input), "--out", path_str(&out)];
+        args.extend_from_slice(extra);
+        let o = allfocus(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let moving = sim(
+        "moving",
+        &["--breathing", "0.5", "--drift", "1", "--rotation", "0.02"],
+    );
+    let truth: Value =
+        serde_json::from_str(&fs::read_to_string(moving.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(truth["transforms"].as_array().unwrap().len(), 30);
+    let aligned = stack(&moving, "aligned", &[]);
+    let s = summary(&aligned);
+    assert_eq!(s["alignment"]["warped"], true);
+    assert_eq!(s["alignment"]["reference"], 15);
+    let a: Value =
+        serde_json::from_str(&fs::read_to_string(aligned.join("align.json")).unwrap()).unwrap();
+    assert_eq!(a["planes"].as_array().unwrap().len(), 30);
+    assert_eq!(
+        a["planes"][15]["matrix"],
+        serde_json::json!([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    );
+    // Plane 0 is 15 planes below the reference: 0.5 % smaller each.
+    let scale0 = a["planes"][0]["scale"].as_f64().unwrap();
+    assert!((scale0 - 1.005f64.powi(-15)).abs() < 0.003, "{scale0}");
+    let e = eval_json(&moving, &aligned);
+    let corner = e["alignment"]["corner_rms_px"].as_f64().unwrap();
+    assert!(corner < 1.0, "corner error {corner} px");
+    let unaligned = stack(&moving, "unaligned", &["--align", "none"]);
+    let psnr = |v: &Value| v["aif"]["psnr_db"].as_f64().unwrap();
+    let u = eval_json(&moving, &unaligned);
+    assert!(
+        psnr(&e) > psnr(&u) + 5.0,
+        "aligned {} dB, unaligned {} dB",
+        psnr(&e),
+        psnr(&u)
+    );
+    assert!(u.get("alignment").is_none());
+
+    // --crop writes the common rectangle and records it.
+    let cropped = stack(&moving, "cropped", &["--crop"]);
+    let rect = summary(&cropped)["alignment"]["crop"].clone();
+    let (w, h) = (rect[2].as_u64().unwrap(), rect[3].as_u64().unwrap());
+    assert!(w < 256 && h < 192 && w > 150 && h > 100, "{rect}");
+    assert_eq!(summary(&cropped)["width"], w);
+    assert_eq!(
+        read_image(cropped.join("aif.png")).unwrap().width() as u64,
+        w
+    );
+
+    // A still stack: auto looks, finds nothing, and stacks as none does.
+    let still = sim("still", &[]);
+    let auto = stack(&still, "auto", &[]);
+    let none = stack(&still, "none", &["--align", "none"]);
+    assert_eq!(summary(&auto)["alignment"]["warped"], false);
+    for f in [
+        "aif.png",
+        "index.png",
+        "height.png",
+        "depth.tif",
+        "confidence.tif",
+    ] {
+        assert_eq!(
+            fs::read(auto.join(f)).unwrap(),
+            fs::read(none.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+
+    // `align` writes the aligned frames and the same transforms.
+    let dir = tmp.path().join("frames");
+    let o = allfocus(&["align", path_str(&moving), "--out", path_str(&dir)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(dir.join("aligned_000.png").is_file() && dir.join("aligned_029.png").is_file());
+    let b: Value =
+        serde_json::from_str(&fs::read_to_string(dir.join("align.json")).unwrap()).unwrap();
+    assert_eq!(b["planes"][0]["matrix"], a["planes"][0]["matrix"]);
+
+    // Unusable options fail cleanly.
+    let bad = tmp.path().join("bad");
+    assert_fails(
+        "reference beyond the planes",
+        &[
+            "stack",
+            path_str(&moving),
+            "--align-reference",
+            "30",
+            "--out",
+            path_str(&bad),
+        ],
+        &bad,
+    );
+}

@@ -60,6 +60,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
         swing_um: Some(truth.swing_um as f32),
         descending: truth.direction == sim::Direction::Down,
         discovery: Default::default(),
+        align: Default::default(),
+        crop: false,
     };
     let done = stack_to_dir(&frames, out, &opts)?;
     let r = &done.result;

@@ -112,12 +112,46 @@ pub fn run(args: EvalArgs) -> Result<()> {
         .context("--result or --aif is needed")?;
     let result = load_result(dir)?;
     let report = evaluate(&truth, &result)?;
+    let alignment = score_alignment(&truth, dir)?;
     if args.json {
-        say!("{}", serde_json::to_string_pretty(&report)?);
+        let mut value = serde_json::to_value(report)?;
+        if let (Some(a), Some(map)) = (&alignment, value.as_object_mut()) {
+            map.insert("alignment".into(), serde_json::to_value(a)?);
+        }
+        say!("{}", serde_json::to_string_pretty(&value)?);
     } else {
         print_report(&report);
+        if let Some(a) = &alignment {
+            say!(
+                "  alignment: corner error RMS {:.3} px, max {:.3} px over {} planes",
+                a.corner_rms_px,
+                a.corner_max_px,
+                a.per_plane_px.len()
+            );
+        }
     }
     Ok(())
+}
+
+/// The alignment's corner error, when the truth knows the frames' motion
+/// (`simulate --breathing/--drift/--rotation`) and the result has an
+/// `align.json`.
+fn score_alignment(truth: &Truth, dir: &Path) -> Result<Option<allfocus::align::AlignScore>> {
+    let path = dir.join("align.json");
+    if truth.transforms.is_empty() || !path.is_file() {
+        return Ok(None);
+    }
+    let a: allfocus::align::Alignment = serde_json::from_slice(&fs::read(&path)?)
+        .with_context(|| format!("{} is not an alignment", path.display()))?;
+    let mut by_plane = vec![allfocus::align::Transform::IDENTITY; truth.planes];
+    for (i, m) in truth.transforms.iter().enumerate() {
+        let k = *truth
+            .plane_index
+            .get(i)
+            .context("truth.json: more transforms than frames")?;
+        by_plane[k] = allfocus::align::Transform { m: *m };
+    }
+    Ok(Some(allfocus::align::score(&a, &by_plane)?))
 }
 
 /// The report as a short table.

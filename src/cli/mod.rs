@@ -9,6 +9,7 @@ macro_rules! say {
     }};
 }
 
+pub mod align;
 pub mod batch;
 pub mod bench;
 pub mod demo;

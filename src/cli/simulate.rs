@@ -41,6 +41,31 @@ pub struct SimulateArgs {
     /// Renders without shot and read noise.
     #[arg(long)]
     pub no_noise: bool,
+    /// Focus breathing: each plane's frame is scaled by this much (%) against
+    /// the one below, about the image centre (the middle plane is the truth's).
+    #[arg(
+        long,
+        value_name = "PCT",
+        default_value_t = 0.0,
+        allow_hyphen_values = true
+    )]
+    pub breathing: f64,
+    /// Drift: each plane's frame shifts by this many px in x (half in y).
+    #[arg(
+        long,
+        value_name = "PX",
+        default_value_t = 0.0,
+        allow_hyphen_values = true
+    )]
+    pub drift: f64,
+    /// Each plane's frame turns by this many degrees against the one below.
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 0.0,
+        allow_hyphen_values = true
+    )]
+    pub rotation: f64,
     #[arg(long, short, value_name = "DIR")]
     pub out: PathBuf,
 }
@@ -90,7 +115,19 @@ pub fn config(args: &SimulateArgs) -> Result<SimConfig> {
 pub fn run(args: SimulateArgs) -> Result<()> {
     let cfg = config(&args)?;
     let t = Instant::now();
-    let stack = sim::render(&cfg)?;
+    let mut stack = sim::render(&cfg)?;
+    for (name, v, limit) in [
+        ("--breathing", args.breathing, 10.0),
+        ("--drift", args.drift, 100.0),
+        ("--rotation", args.rotation, 10.0),
+    ] {
+        if !(v.is_finite() && v.abs() <= limit) {
+            bail!("{name} must be within ±{limit}, got {v}");
+        }
+    }
+    if args.breathing != 0.0 || args.drift != 0.0 || args.rotation != 0.0 {
+        sim::apply_motion(&mut stack, args.breathing, args.drift, args.rotation)?;
+    }
     let render_s = t.elapsed().as_secs_f64();
     sim::write_stack(&stack, &args.out)?;
     say!(

@@ -7,6 +7,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use allfocus::align::{self, AlignMode, AlignModel, AlignOptions};
 use allfocus::focus::FocusMeasure;
 use allfocus::io::{self, DiscoverOptions, FrameSource, Staged};
 use allfocus::{
@@ -28,6 +29,28 @@ pub const INDEX_PNG: &str = "index.png";
 pub const DEPTH_TIF: &str = "depth.tif";
 pub const CONFIDENCE_TIF: &str = "confidence.tif";
 pub const SUMMARY_JSON: &str = "summary.json";
+/// Every plane's transform, when the frames' alignment was estimated.
+pub const ALIGN_JSON: &str = "align.json";
+
+/// Frames up to this size are kept between the alignment's two passes; larger
+/// ones are decoded again (their reduced planes stay at most 1 MB each).
+const KEEP_FRAME_BYTES: usize = 1 << 20;
+
+/// Whether the stacker holds frames of a sweep not finished.
+fn planes_pushed_unwarped(stacker: &Stacker) -> bool {
+    stacker.planes_pushed() > 0
+}
+
+fn frame_bytes(f: &Frame) -> usize {
+    f.width() as usize
+        * f.height() as usize
+        * f.format().channels()
+        * if f.format() == PixelFormat::Gray16 {
+            2
+        } else {
+            1
+        }
+}
 
 #[derive(Debug, clap::Args)]
 pub struct StackArgs {
@@ -77,6 +100,22 @@ pub struct StackFlags {
     /// warning.
     #[arg(long)]
     pub strict: bool,
+    /// Align the frames before stacking (focus breathing, drift, rotation):
+    /// auto estimates and warps only if some plane moves a corner by 0.5 px
+    /// or more; on always warps; none does neither.
+    #[arg(long, value_name = "MODE", default_value = "auto")]
+    pub align: AlignMode,
+    /// What the alignment may find: translation, similarity (shift,
+    /// rotation, scale) or affine.
+    #[arg(long, value_name = "MODEL", default_value = "similarity")]
+    pub align_model: AlignModel,
+    /// The plane k the others are aligned to [default: the middle, N/2].
+    #[arg(long, value_name = "K")]
+    pub align_reference: Option<usize>,
+    /// Writes only the rectangle that every aligned plane covers (recorded
+    /// in summary.json and align.json; coordinates stay the reference's).
+    #[arg(long)]
+    pub crop: bool,
 }
 
 impl StackFlags {
@@ -95,6 +134,12 @@ impl StackFlags {
                 series: self.series.clone(),
                 strict: self.strict,
             },
+            align: AlignOptions {
+                mode: self.align,
+                model: self.align_model,
+                reference: self.align_reference,
+            },
+            crop: self.crop,
         }
     }
 }
@@ -110,6 +155,10 @@ pub struct StackOptions {
     pub descending: bool,
     /// Which images of a folder input are its planes.
     pub discovery: DiscoverOptions,
+    /// Whether and how the frames are aligned.
+    pub align: AlignOptions,
+    /// Writes only the rectangle every aligned plane covers.
+    pub crop: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -120,6 +169,34 @@ pub struct Parameters {
     pub swing_um: f32,
     pub plane_um: f32,
     pub descending: bool,
+}
+
+/// `summary.json`'s `alignment`.
+#[derive(Debug, Serialize)]
+pub struct AlignSummary {
+    pub mode: AlignMode,
+    pub model: AlignModel,
+    /// `--align-reference` as given (null: the middle plane).
+    pub reference_requested: Option<usize>,
+    /// Whether `--crop` was given.
+    pub crop_requested: bool,
+    /// The reference plane k; null when nothing was estimated.
+    pub reference: Option<usize>,
+    /// Whether transforms were estimated (align.json written).
+    pub estimated: bool,
+    /// `auto`'s quick look: the largest corner shift between neighbours
+    /// (px); below 0.2 px the stack counts as still and is not estimated
+    /// further.
+    pub quick_pair_shift_px: Option<f64>,
+    /// Whether the frames were warped before stacking.
+    pub warped: bool,
+    pub max_corner_shift_px: Option<f64>,
+    /// Planes that could not be aligned (they took a neighbour's transform).
+    pub failed_planes: Vec<usize>,
+    /// `--crop`'s rectangle `[x, y, width, height]` in reference pixels.
+    pub crop: Option<[u32; 4]>,
+    /// Estimation and warping.
+    pub time_s: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -149,6 +226,7 @@ pub struct Summary {
     pub adapter: Option<String>,
     pub backend_reason: String,
     pub parameters: Parameters,
+    pub alignment: AlignSummary,
     pub timings: Timings,
     /// The input files, in input order (one entry for a multi-page TIFF).
     pub inputs: Vec<String>,
@@ -406,7 +484,6 @@ pub fn stack_to_dir_with(
         None => (Stacker::new(config, opts.backend)?, None),
     };
     let setup = t.elapsed();
-    let t = Instant::now();
     let mut choice = stacker.backend().clone();
     if let Some(reason) = pipeline.backend_reason {
         choice.reason = reason.to_string();
@@ -421,22 +498,177 @@ pub fn stack_to_dir_with(
             .unwrap_or_default(),
         choice.reason
     );
-    stacker
-        .push(&first, plane_of(0))
-        .map_err(|e| frame_error(e, &labels[0]))?;
-    source.recycle(first);
-    compute += t.elapsed();
-    progress.iter_mut().for_each(Progress::inc);
-    for (i, label) in labels.iter().enumerate().skip(1) {
-        let frame = next_frame(&mut source, label, &mut decode)?;
-        let t = Instant::now();
-        stacker
-            .push(&frame, plane_of(i))
-            .map_err(|e| frame_error(e, label))?;
-        source.recycle(frame);
-        compute += t.elapsed();
+
+    // Pass 1: every frame decoded once. With alignment, each leaves a reduced
+    // grey plane for the estimation (and, when small, itself for pass 2);
+    // without alignment, or with `auto` (which warps only if the planes
+    // move), frames are pushed as they come.
+    let mode = if n >= 2 {
+        opts.align.mode
+    } else {
+        AlignMode::None
+    };
+    let estimating = mode != AlignMode::None;
+    let push_now = mode != AlignMode::On;
+    // Whether the frames are still pushed as they come (`auto` stops once
+    // its first pair moves).
+    let mut speculate = true;
+    let reduction = align::reduction_for(config.width, config.height);
+    let quick_reduction = align::quick_reduction_for(config.width, config.height);
+    let keep = estimating && frame_bytes(&first) <= KEEP_FRAME_BYTES;
+    let mut reduced = Vec::new();
+    let mut quick = Vec::new();
+    let mut kept_frames = Vec::new();
+    let mut align_time = Duration::ZERO;
+    let mut frame = Some(first);
+    for (i, label) in labels.iter().enumerate() {
+        let f = match frame.take() {
+            Some(f) => f,
+            None => next_frame(&mut source, label, &mut decode)?,
+        };
+        if (f.width(), f.height()) != (config.width, config.height) {
+            return Err(frame_error(
+                Error::SizeMismatch {
+                    want_w: config.width,
+                    want_h: config.height,
+                    got_w: f.width(),
+                    got_h: f.height(),
+                },
+                label,
+            ));
+        }
+        if estimating {
+            // `auto` first takes a quick look at small planes; the full
+            // estimation's planes come from the kept frames, or from here.
+            let t = Instant::now();
+            let r = align::reduce(&f, reduction);
+            if mode == AlignMode::Auto {
+                quick.push(r.block_reduced(quick_reduction / reduction));
+                // A stack that moves at its first pair already will be
+                // warped: stop pushing frames as they are.
+                if i == 1
+                    && align::quick_shift_of(
+                        &quick[0],
+                        &quick[1],
+                        quick_reduction,
+                        config.width,
+                        config.height,
+                        opts.align.model,
+                    ) >= align::PAIR_DEADBAND_PX
+                {
+                    speculate = false;
+                }
+            }
+            if !keep {
+                reduced.push(r);
+            }
+            align_time += t.elapsed();
+        }
+        if push_now && speculate {
+            let t = Instant::now();
+            stacker
+                .push(&f, plane_of(i))
+                .map_err(|e| frame_error(e, label))?;
+            compute += t.elapsed();
+        }
+        if keep {
+            kept_frames.push(f);
+        } else {
+            source.recycle(f);
+        }
         progress.iter_mut().for_each(Progress::inc);
     }
+    drop(progress);
+    let mut quick_shift = None;
+    if mode == AlignMode::Auto {
+        let t = Instant::now();
+        let shift = align::quick_pair_shift(
+            &quick,
+            quick_reduction,
+            config.width,
+            config.height,
+            opts.align.model,
+        );
+        drop(quick);
+        align_time += t.elapsed();
+        log::info!(
+            "alignment: the quick look moves a corner by {shift:.3} px at most between neighbours"
+        );
+        quick_shift = Some(shift);
+    }
+    let still = quick_shift.is_some_and(|s| s < align::PAIR_DEADBAND_PX);
+    let alignment = if estimating && !still {
+        let t = Instant::now();
+        if keep {
+            reduced = kept_frames
+                .par_iter()
+                .map(|f| align::reduce(f, reduction))
+                .collect();
+        }
+        let a = align::estimate(
+            &reduced,
+            &plane_of,
+            config.width,
+            config.height,
+            reduction,
+            &opts.align,
+        )?;
+        drop(reduced);
+        align_time += t.elapsed();
+        for p in a.planes.iter().filter(|p| p.failure.is_some()) {
+            eprintln!(
+                "warning: plane {} could not be aligned ({}): it takes its neighbour's transform",
+                p.plane,
+                p.failure.as_deref().unwrap_or_default()
+            );
+        }
+        Some(a)
+    } else {
+        None
+    };
+    let warped = alignment
+        .as_ref()
+        .is_some_and(|a| mode == AlignMode::On || a.moves());
+    if warped {
+        let a = alignment.as_ref().expect("estimated");
+        if push_now && planes_pushed_unwarped(&stacker) {
+            // `auto` pushed frames as they were: that sweep is dropped.
+            let t = Instant::now();
+            stacker.finish()?;
+            compute += t.elapsed();
+        }
+        let mut again = (!keep)
+            .then(|| FrameSource::open_with(inputs, &opts.discovery))
+            .transpose()?;
+        let mut kept_iter = kept_frames.drain(..);
+        let mut progress = pipeline.progress.then(|| Progress::new(n, "aligning"));
+        let mut out = Frame::zeros(config.width, config.height, config.format)?;
+        for (i, label) in labels.iter().enumerate() {
+            let f = match again.as_mut() {
+                Some(src) => next_frame(src, label, &mut decode)?,
+                None => kept_iter.next().expect("every frame was kept"),
+            };
+            let t = Instant::now();
+            let tables = align::warp::Tables::new(
+                &a.transform(plane_of(i)),
+                align::warp::WarpParams {
+                    width: config.width,
+                    height: config.height,
+                    src_width: f.width(),
+                    src_height: f.height(),
+                },
+            )?;
+            align::warp::warp_into(&f, &tables, &mut out).map_err(|e| frame_error(e, label))?;
+            align_time += t.elapsed();
+            let t = Instant::now();
+            stacker
+                .push(&out, plane_of(i))
+                .map_err(|e| frame_error(e, label))?;
+            compute += t.elapsed();
+            progress.iter_mut().for_each(Progress::inc);
+        }
+    }
+    drop(kept_frames);
     let t = Instant::now();
     let result = match kept {
         Some(mut result) => {
@@ -446,13 +678,29 @@ pub fn stack_to_dir_with(
         None => stacker.finish()?,
     };
     compute += t.elapsed();
-    drop(progress);
+    let crop = match (&alignment, opts.crop) {
+        (Some(a), true) if warped => {
+            let rect = a.common_rect;
+            if rect[2] == 0 || rect[3] == 0 {
+                bail!("--crop: no rectangle is covered by every plane");
+            }
+            Some(rect)
+        }
+        _ => None,
+    };
+    let result = match crop {
+        Some(rect) => align::crop_result(&result, rect)?,
+        None => result,
+    };
 
     let t = Instant::now();
     let created = !out.exists();
     fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let written = (|| {
         let mut staged = stage_outputs(out, &result, pipeline.serial_encode)?;
+        if let Some(a) = &alignment {
+            staged.push(stage_json(&out.join(ALIGN_JSON), a)?);
+        }
         let encode_s = t.elapsed().as_secs_f64();
         let summary = Summary {
             width: result.width,
@@ -469,6 +717,24 @@ pub fn stack_to_dir_with(
                 swing_um,
                 plane_um: config.plane_um(),
                 descending: opts.descending,
+            },
+            alignment: AlignSummary {
+                mode: opts.align.mode,
+                model: opts.align.model,
+                reference_requested: opts.align.reference,
+                crop_requested: opts.crop,
+                reference: alignment.as_ref().map(|a| a.reference),
+                estimated: alignment.is_some(),
+                quick_pair_shift_px: quick_shift,
+                warped,
+                max_corner_shift_px: alignment.as_ref().map(|a| a.max_corner_shift_px),
+                failed_planes: alignment
+                    .iter()
+                    .flat_map(|a| a.planes.iter().filter(|p| p.failure.is_some()))
+                    .map(|p| p.plane)
+                    .collect(),
+                crop,
+                time_s: align_time.as_secs_f64(),
             },
             timings: Timings {
                 setup_s: setup.as_secs_f64(),

@@ -551,7 +551,63 @@ fn make_truth(
         aif,
         depth_um,
         depth_mask,
+        transforms: Vec::new(),
     }
+}
+
+/// The frames' motion of a non-telecentric, drifting rig: plane k's frame is
+/// the scene seen through `T_k = about(s^d, d·rotation, d·drift)` about the
+/// image centre, `d = k − N/2` planes from the middle plane, `s = 1 +
+/// breathing/100`, the drift `(drift, drift/2)` px a plane. `T_k` maps a
+/// middle-plane pixel to the frame's pixel.
+pub fn plane_motion(
+    planes: usize,
+    width: u32,
+    height: u32,
+    breathing_pct: f64,
+    drift_px: f64,
+    rotation_deg: f64,
+) -> Vec<crate::align::Transform> {
+    let c = ((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0);
+    (0..planes)
+        .map(|k| {
+            let d = k as f64 - (planes / 2) as f64;
+            crate::align::Transform::about(
+                (1.0 + breathing_pct / 100.0).powf(d),
+                (d * rotation_deg).to_radians(),
+                (d * drift_px, d * drift_px / 2.0),
+                c,
+            )
+        })
+        .collect()
+}
+
+/// Moves every frame of `stack` by [`plane_motion`] (bilinear, borders
+/// repeated) and records the maps in `truth.transforms`.
+pub fn apply_motion(
+    stack: &mut SimStack,
+    breathing_pct: f64,
+    drift_px: f64,
+    rotation_deg: f64,
+) -> Result<()> {
+    let t = &stack.truth;
+    let motion = plane_motion(
+        t.planes,
+        t.width,
+        t.height,
+        breathing_pct,
+        drift_px,
+        rotation_deg,
+    );
+    let mut transforms = Vec::with_capacity(stack.frames.len());
+    for (i, frame) in stack.frames.iter_mut().enumerate() {
+        let m = motion[stack.truth.plane_index[i]];
+        // The frame sampled at a pixel y shows the scene at T⁻¹·y.
+        *frame = crate::align::warp::warp(frame, &m.inverse(), frame.width(), frame.height())?;
+        transforms.push(m.m);
+    }
+    stack.truth.transforms = transforms;
+    Ok(())
 }
 
 /// The file name of frame `i` of `n`: `frame_000.png`, … (zero-padded to at

@@ -105,6 +105,12 @@ pub struct Truth {
     /// Where the depth is defined (see the module docs).
     #[serde(skip)]
     pub depth_mask: Vec<bool>,
+    /// Each frame's known motion (`simulate --breathing/--drift/--rotation`),
+    /// in file order: the 2×3 map from a pixel of the middle plane (k = N/2,
+    /// where the truth images are) to that frame's pixel. Empty when the
+    /// frames do not move.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub transforms: Vec<[[f64; 3]; 2]>,
 }
 
 fn placeholder_frame() -> Frame {

@@ -35,7 +35,8 @@ pub fn up_to_date(spec: &StackSpec, out: &Path, opts: &StackOptions) -> Option<P
         && p["dispersion_radius"].as_u64()? == u64::from(opts.focus.dispersion_radius)
         && p["area_radius"].as_u64()? == u64::from(opts.focus.area_radius)
         && p["descending"].as_bool()? == opts.descending
-        && p["swing_um"].as_f64()? as f32 == swing;
+        && p["swing_um"].as_f64()? as f32 == swing
+        && same_alignment(&v["alignment"], opts);
     if !same {
         return None;
     }
@@ -62,6 +63,19 @@ pub fn up_to_date(spec: &StackSpec, out: &Path, opts: &StackOptions) -> Option<P
         width: v["width"].as_u64()? as u32,
         height: v["height"].as_u64()? as u32,
     })
+}
+
+/// Whether a result's `alignment` (summary.json) was made with the
+/// alignment settings of `opts`; results from before alignment existed were
+/// not aligned, which `--align none` alone reproduces.
+fn same_alignment(a: &Value, opts: &StackOptions) -> bool {
+    if a.is_null() {
+        return opts.align.mode == allfocus::align::AlignMode::None && !opts.crop;
+    }
+    serde_json::to_value(opts.align.mode).ok().as_ref() == Some(&a["mode"])
+        && serde_json::to_value(opts.align.model).ok().as_ref() == Some(&a["model"])
+        && a["reference_requested"].as_u64() == opts.align.reference.map(|r| r as u64)
+        && a["crop_requested"].as_bool() == Some(opts.crop)
 }
 
 /// Removes the `NAME.tmp` files a killed run may have left in `out`.
