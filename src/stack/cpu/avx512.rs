@@ -8,7 +8,7 @@
 //!   of the eight differences before adding (about 80 operations per 64
 //!   pixels); here the differences are taken on whole registers of bytes and
 //!   summed in pairs by `vpmaddubsw` (about 48).
-//! - The selection: [`super::select_block`] is the same selection for the
+//! - The selection: [`super::select::select_block`] is the same selection for the
 //!   autovectoriser, and LLVM keeps its state in memory, one frame at a time,
 //!   blending with masked stores. Run over a whole batch per block, those
 //!   masked stores are read back at once, and the store forwarding they
@@ -74,7 +74,7 @@ fn store<L: Pod>(s: &mut [L], at: usize, v: __m512i) {
 }
 
 /// One D row entering the running vertical area sum, for r = 1 (the CPU twin
-/// of `iqm.wgsl`'s inner sum, like [`super::disp_block`]): with `rows` the
+/// of `iqm.wgsl`'s inner sum, like [`super::kernel::disp_block`]): with `rows` the
 /// padded sample rows y−1, y, y+1 (clamped), `d = Σ |I(x,y) − I(x+p,y+q)|`
 /// over the 3×3 neighbourhood, then `vs += d − ring` (`− ring` only where
 /// `leaving`) and `ring = d`, in lanes `L` (u16 or u32).
@@ -149,9 +149,9 @@ pub(super) fn disp_row_r1<L: Pod>(rows: [&[u8]; 3], ring: &mut [L], vs: &mut [L]
     }
 }
 
-/// The selection kernel for one lane width: [`super::area_sum_row`] (for a
+/// The selection kernel for one lane width: [`super::kernel::area_sum_row`] (for a
 /// window known at compile time, `W`, or `batch.window` where `W` is 0) and
-/// [`super::select_block`] for every frame of `batch`, over one state row;
+/// [`super::select::select_block`] for every frame of `batch`, over one state row;
 /// bit-identical to running them frame by frame. One body for both widths,
 /// with the width's intrinsics as arguments.
 macro_rules! select_kernel {
@@ -285,7 +285,7 @@ pub(super) fn select_row16(st: StateRow<'_, u16>, batch: &BatchRow<'_, u16>) {
 }
 
 /// The selection of one state row with u32 lanes, from the IQM itself
-/// (`batch.window` 1: the area is summed ahead by [`super::area_sum_row`]).
+/// (`batch.window` 1: the area is summed ahead by [`super::kernel::area_sum_row`]).
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(super) fn select_row32(st: StateRow<'_, u32>, batch: &BatchRow<'_, u32>) {
     debug_assert_eq!(batch.window, 1);
