@@ -88,7 +88,7 @@ pub(super) fn decode_with(bytes: &[u8], scratch: &mut Scratch, reuse: Vec<u8>) -
         (Color::Gray, 8) => Frame::gray8(w, h, out),
         (Color::Gray, _) => Frame::gray16(w, h, big_endian(&out)),
         (Color::Rgb, 8) => Frame::rgb8(w, h, out),
-        (Color::Rgb, _) => Frame::gray16(w, h, super::rgb16_to_gray(&big_endian(&out), 3)),
+        (Color::Rgb, _) => Frame::gray16(w, h, super::decode::rgb16_to_gray(&big_endian(&out), 3)),
     }
     .ok()
 }
@@ -399,7 +399,7 @@ mod tests {
     /// The reference: the `png` crate through `image` (the fallback path).
     fn reference(bytes: &[u8]) -> Frame {
         let image = image::load_from_memory(bytes).unwrap();
-        super::super::from_dynamic(std::path::Path::new("x.png"), image).unwrap()
+        super::super::decode::from_dynamic(std::path::Path::new("x.png"), image).unwrap()
     }
 
     const FILTERS: [png::Filter; 6] = [
