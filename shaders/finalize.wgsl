@@ -6,42 +6,7 @@
 // formula for formula in f32 (a device may round a division or fuse a
 // multiply-add differently, so floats agree within a tolerance).
 
-struct SweepParams {
-    width: u32,
-    height: u32,
-    planes: u32,
-    format: u32,
-    dispersion_radius: u32,
-    area_radius: u32,
-    plane_um: f32,
-    measure: u32,
-}
-
-struct BandParams {
-    y0: u32,
-    rows: u32,
-    py0: u32,
-    seg_rows: u32,
-    stride: u32,
-    row_words: u32,
-    slot_words: u32,
-    iqm_words: u32,
-}
-
-const UNKNOWN: u32 = 0xffffffffu;
-const F_BEST_IQM: u32 = 0u;
-const F_BEST_INV: u32 = 1u;
-const F_SUM_LO: u32 = 2u;
-const F_SUM_HI: u32 = 3u;
-const F_AIF: u32 = 4u;
-const F_LEFT: u32 = 5u;
-const F_RIGHT: u32 = 6u;
-// Fields of `out`, each `quads` vec4s long.
-const O_META: u32 = 0u;
-const O_PEAK: u32 = 1u;
-const O_DEPTH: u32 = 2u;
-const O_CONF: u32 = 3u;
-const O_AIF: u32 = 4u;
+// SweepParams, BandParams and the F_* / O_* fields: shaders/common.wgsl.
 
 @group(0) @binding(0) var<uniform> sweep: SweepParams;
 @group(0) @binding(1) var<uniform> band: BandParams;

@@ -7,46 +7,22 @@
 // segment of rows for a quad of 4 adjacent columns, keeping a sliding window of
 // samples and a ring of horizontal D sums in registers: no shared memory and no
 // barriers (on lavapipe a 16x16 shared-memory tile kernel is 20x slower).
-// CPU twin: `iqm_invocation` in src/gpu/twin.rs, loop for loop.
+// CPU twin: `iqm_invocation` in src/gpu/twin/iqm.rs, loop for loop.
 
-struct SweepParams {
-    width: u32,
-    height: u32,
-    planes: u32,
-    format: u32,
-    dispersion_radius: u32,
-    area_radius: u32,
-    plane_um: f32,
-    measure: u32,
-}
-
-struct BandParams {
-    y0: u32,
-    rows: u32,
-    py0: u32,
-    seg_rows: u32,
-    stride: u32,
-    row_words: u32,
-    slot_words: u32,
-    iqm_words: u32,
-}
-
-// r, a and the pixel format, set from SweepParams when the pipeline is built
-// so that every loop below has a constant trip count and unrolls into registers.
-override R: u32 = 1u;
-override A: u32 = 2u;
-override FORMAT: u32 = 0u;
-// Every IQM fits 16 bits: the slot holds two per word.
-override NARROW: bool = false;
-
-// Array sizes for the largest radii; the host rewrites these five lines to
-// the sizes one sweep's radii use (`iqm_source` in src/gpu/stacker.rs),
-// since WGSL cannot size a private array by an override.
-const MAX_WR: u32 = 17u;    // 2 r + 1 window rows, r <= 8
-const MAX_WC: u32 = 52u;    // 4 + 2 (a + r) window columns, a <= 16
-const MAX_DC: u32 = 36u;    // 4 + 2 a columns of D
-const MAX_WORDS: u32 = 40u; // words under one window row (RGB, a + r = 24)
-const MAX_RING: u32 = 33u;  // 2 a + 1 rows of horizontal sums
+// SweepParams and BandParams: shaders/common.wgsl. From the host's
+// specialisation constants (`gpu::shader` in src/gpu/shader.rs), set from
+// SweepParams when the pipeline is built so that every loop has a constant
+// trip count and unrolls into registers:
+//   R, A, FORMAT  r, a and the pixel format;
+//   NARROW        every IQM fits 16 bits: the slot holds two per word;
+//   MAX_WR        2 r + 1 window rows, r <= 8
+//   MAX_WC        4 + 2 (a + r) window columns, a <= 16
+//   MAX_DC        4 + 2 a columns of D
+//   MAX_WORDS     words under one window row (RGB, a + r = 24)
+//   MAX_RING      2 a + 1 rows of horizontal sums
+// the array sizes for this sweep's radii (WGSL cannot size a private array by
+// an override, and arrays sized for the largest radii make lavapipe compile
+// the kernel ~4x slower).
 
 @group(0) @binding(0) var<uniform> sweep: SweepParams;
 @group(0) @binding(1) var<uniform> band: BandParams;

@@ -18,42 +18,14 @@
 // All in u32: every value and partial sum fits 32 bits (FocusMeasure::validate),
 // and the variance's wrapping difference is exact because its result does.
 // CPU twins: `measure_point_invocation` and `measure_area_invocation` in
-// src/gpu/twin.rs, loop for loop.
+// src/gpu/twin/measure.rs, loop for loop.
 
-struct SweepParams {
-    width: u32,
-    height: u32,
-    planes: u32,
-    format: u32,
-    dispersion_radius: u32,
-    area_radius: u32,
-    plane_um: f32,
-    measure: u32,
-}
-
-struct BandParams {
-    y0: u32,
-    rows: u32,
-    py0: u32,
-    seg_rows: u32,
-    stride: u32,
-    row_words: u32,
-    slot_words: u32,
-    iqm_words: u32,
-}
-
-// FocusMeasure::code().
-const MLAP: u32 = 1u;
-const TENENGRAD: u32 = 2u;
-const VARIANCE: u32 = 3u;
-
-// The measure, the area radius and the pixel format, set from SweepParams
-// when the pipelines are built so that the loops have constant trip counts.
-override MEASURE: u32 = 1u;
-override A: u32 = 2u;
-override FORMAT: u32 = 0u;
-// Every focus value fits 16 bits: the slot holds two per word.
-override NARROW: bool = false;
+// SweepParams, BandParams and the measure codes (MLAP, TENENGRAD, VARIANCE):
+// shaders/common.wgsl. From the host's specialisation constants, set from
+// SweepParams when the pipelines are built so that the loops have constant
+// trip counts: MEASURE, A and FORMAT (the measure, the area radius and the
+// pixel format) and NARROW (every focus value fits 16 bits: the slot holds
+// two per word).
 
 @group(0) @binding(0) var<uniform> sweep: SweepParams;
 @group(0) @binding(1) var<uniform> band: BandParams;

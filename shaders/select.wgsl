@@ -5,61 +5,12 @@
 // the IQM of the planes next to it (for the sub-plane depth fit), the last
 // frame's IQM and the running IQM sum (u32 lo/hi with carry: WGSL has no u64).
 // The state is read and written once per batch of up to 16 frames.
-// CPU twin: `select_invocation` in src/gpu/twin.rs (and `select_row` in
-// src/stack/cpu.rs, whose Below/Above/None logic this repeats).
+// CPU twin: `select_invocation` in src/gpu/twin/select.rs (and `select_block` in
+// src/stack/cpu/select.rs, whose Below/Above/None logic this repeats).
 
-struct SweepParams {
-    width: u32,
-    height: u32,
-    planes: u32,
-    format: u32,
-    dispersion_radius: u32,
-    area_radius: u32,
-    plane_um: f32,
-    measure: u32,
-}
-
-struct BandParams {
-    y0: u32,
-    rows: u32,
-    py0: u32,
-    seg_rows: u32,
-    stride: u32,
-    row_words: u32,
-    slot_words: u32,
-    iqm_words: u32,
-}
-
-struct PushParams {
-    plane: u32,
-    inv_plane: u32,
-    // 0: previous push was plane k - 1, 1: plane k + 1, 2: anything else.
-    neighbour: u32,
-    slot: u32,
-}
-
-struct BatchParams {
-    count: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-    frames: array<PushParams, BATCH>,
-}
-
-const BATCH: u32 = 16u;
-// Every IQM fits 16 bits: the IQM slots hold two per word.
-override NARROW: bool = false;
-const UNKNOWN: u32 = 0xffffffffu;
-const NO_SLOT: u32 = 0xffffffffu;
-// Fields of `state`, each `quads` vec4s long.
-const F_BEST_IQM: u32 = 0u;
-const F_BEST_INV: u32 = 1u;
-const F_SUM_LO: u32 = 2u;
-const F_SUM_HI: u32 = 3u;
-const F_AIF: u32 = 4u;
-const F_LEFT: u32 = 5u;
-const F_RIGHT: u32 = 6u;
-const F_PREV: u32 = 7u;
+// The structs, BATCH, UNKNOWN, NO_SLOT and the F_* fields: shaders/common.wgsl;
+// NARROW (every IQM fits 16 bits: the IQM slots hold two per word), from the
+// host's specialisation constants.
 
 @group(0) @binding(0) var<uniform> sweep: SweepParams;
 @group(0) @binding(1) var<uniform> band: BandParams;

@@ -27,9 +27,11 @@
 //! and frame (`examples/gpu_probe.rs`). Two things matter there: a memory
 //! access costs as much as dozens of ALU operations, and loops must unroll so
 //! the windows live in registers (hence constant trip counts through
-//! pipeline overrides, and no wgpu loop-bounding counter).
+//! the specialisation constants `shader` prepends to each shader, and no wgpu
+//! loop-bounding counter).
 
 pub mod layout;
+mod shader;
 mod stacker;
 pub mod twin;
 

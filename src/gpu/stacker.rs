@@ -7,55 +7,17 @@ use std::num::NonZeroU64;
 use std::sync::{mpsc, Arc};
 
 use super::layout::*;
+use super::shader;
 use super::{GpuContext, GpuOptions};
 use crate::error::{Error, Result};
 use crate::frame::FrameView;
-use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine, SweepParams};
-
-const IQM_WGSL: &str = include_str!("../../shaders/iqm.wgsl");
-const SELECT_WGSL: &str = include_str!("../../shaders/select.wgsl");
-const FINALIZE_WGSL: &str = include_str!("../../shaders/finalize.wgsl");
-const MEASURE_WGSL: &str = include_str!("../../shaders/measure.wgsl");
+use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
 
 /// Pushes that may be queued on the device before `push` waits for the oldest.
 const IN_FLIGHT: usize = BATCH;
 
 /// Invocations per workgroup (x) in all four shaders.
 const WORKGROUP: u32 = 64;
-
-/// `iqm.wgsl` with its window arrays sized for this sweep. WGSL cannot size a
-/// private array by an override, and arrays sized for the largest radii make
-/// lavapipe compile the kernel ~4x slower, so the five `const MAX_*` lines
-/// (written for the largest radii, which tests/shaders.rs validates) are
-/// rewritten to the sizes these radii use.
-fn iqm_source(p: &SweepParams) -> String {
-    let (r, a) = (p.dispersion_radius as i32, p.area_radius as i32);
-    let bpp = match p.format {
-        0 => 1,
-        1 => 2,
-        _ => 3,
-    };
-    let (kmin, kmax) = ((-bpp * (a + r)) >> 2, (bpp * (4 + a + r) - 1) >> 2);
-    let sizes = [
-        ("MAX_WR", 2 * r + 1),
-        ("MAX_WC", 4 + 2 * (a + r)),
-        ("MAX_DC", 4 + 2 * a),
-        ("MAX_WORDS", kmax - kmin + 1),
-        ("MAX_RING", 2 * a + 1),
-    ];
-    let mut src = String::with_capacity(IQM_WGSL.len());
-    for line in IQM_WGSL.lines() {
-        let size = sizes
-            .iter()
-            .find(|(name, _)| line.starts_with(&format!("const {name}: u32 = ")));
-        match size {
-            Some((name, v)) => src.push_str(&format!("const {name}: u32 = {v}u;")),
-            None => src.push_str(line),
-        }
-        src.push('\n');
-    }
-    src
-}
 
 /// Runs `f` inside error scopes and turns any wgpu error it caused into
 /// [`Error::Gpu`].
@@ -176,14 +138,8 @@ impl GpuStacker {
     fn build(ctx: Arc<GpuContext>, config: &StackConfig, plan: Plan) -> Self {
         let (device, queue) = (&ctx.device, &ctx.queue);
         let sweep = plan.sweep;
-        let narrow = if plan.narrow { 1.0 } else { 0.0 };
-        let iqm_constants = [
-            ("R", sweep.dispersion_radius as f64),
-            ("A", sweep.area_radius as f64),
-            ("FORMAT", config.format.code() as f64),
-            ("NARROW", narrow),
-        ];
-        let pipeline = |name: &str, src: &str, entry: &str, constants: &[(&str, f64)]| {
+        let narrow = plan.narrow;
+        let pipeline = |name: &str, src: String, entry: &str| {
             // Bounds checks stay on; only the loop-bounding counter wgpu adds
             // to every loop is dropped: it hides the constant trip counts, so
             // nothing unrolls and lavapipe runs the IQM kernel ~10x slower.
@@ -203,30 +159,27 @@ impl GpuStacker {
                 module: &module,
                 entry_point: Some(entry),
                 compilation_options: wgpu::PipelineCompilationOptions {
-                    constants,
+                    constants: &[],
                     zero_initialize_workgroup_memory: false,
                 },
                 cache: None,
             })
         };
-        let measure_constants = [
-            ("MEASURE", sweep.measure as f64),
-            ("A", sweep.area_radius as f64),
-            ("FORMAT", config.format.code() as f64),
-            ("NARROW", narrow),
-        ];
         let point_pass = uses_point_pass(&sweep);
+        let measure = shader::source(shader::MEASURE, &shader::measure_constants(&sweep, narrow));
         let (iqm, area) = if point_pass {
             (
-                pipeline("point", MEASURE_WGSL, "point", &measure_constants),
-                Some(pipeline("area", MEASURE_WGSL, "main", &measure_constants)),
+                pipeline("point", measure.clone(), "point"),
+                Some(pipeline("area", measure, "main")),
             )
         } else {
-            let iqm = pipeline("iqm", &iqm_source(&sweep), "main", &iqm_constants);
+            let src = shader::source(shader::IQM, &shader::iqm_constants(&sweep, narrow));
+            let iqm = pipeline("iqm", src, "main");
             (iqm, None)
         };
-        let select = pipeline("select", SELECT_WGSL, "main", &[("NARROW", narrow)]);
-        let finalize = pipeline("finalize", FINALIZE_WGSL, "main", &[]);
+        let select = shader::source(shader::SELECT, &shader::select_constants(narrow));
+        let select = pipeline("select", select, "main");
+        let finalize = pipeline("finalize", shader::source(shader::FINALIZE, &[]), "main");
 
         let buffer = |label: &str, size: u64, usage: wgpu::BufferUsages| {
             device.create_buffer(&wgpu::BufferDescriptor {
@@ -537,97 +490,5 @@ impl SweepEngine for GpuStacker {
         scoped(&ctx.device, "reading a sweep back", || {
             self.read_back(index, planes_pushed)
         })?
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::focus::FocusParams;
-    use crate::frame::PixelFormat;
-
-    #[test]
-    fn shader_constants_match_the_host() {
-        assert!(SELECT_WGSL.contains(&format!("const BATCH: u32 = {BATCH}u;")));
-        for (name, v) in [
-            ("F_BEST_IQM", F_BEST_IQM),
-            ("F_BEST_INV", F_BEST_INV),
-            ("F_SUM_LO", F_SUM_LO),
-            ("F_SUM_HI", F_SUM_HI),
-            ("F_AIF", F_AIF),
-            ("F_LEFT", F_LEFT),
-            ("F_RIGHT", F_RIGHT),
-        ] {
-            let line = format!("const {name}: u32 = {v}u;");
-            assert!(
-                SELECT_WGSL.contains(&line) && FINALIZE_WGSL.contains(&line),
-                "{line}"
-            );
-        }
-        assert!(SELECT_WGSL.contains(&format!("const F_PREV: u32 = {F_PREV}u;")));
-        for (name, v) in [
-            ("O_META", O_META),
-            ("O_PEAK", O_PEAK),
-            ("O_DEPTH", O_DEPTH),
-            ("O_CONF", O_CONF),
-            ("O_AIF", O_AIF),
-        ] {
-            assert!(
-                FINALIZE_WGSL.contains(&format!("const {name}: u32 = {v}u;")),
-                "{name}"
-            );
-        }
-    }
-
-    #[test]
-    fn measure_codes_match_the_host() {
-        use crate::focus::FocusMeasure;
-        for (name, m) in [
-            ("MLAP", FocusMeasure::Mlap),
-            ("TENENGRAD", FocusMeasure::Tenengrad),
-            ("VARIANCE", FocusMeasure::Variance),
-        ] {
-            let line = format!("const {name}: u32 = {}u;", m.code());
-            assert!(MEASURE_WGSL.contains(&line), "{line}");
-        }
-    }
-
-    #[test]
-    fn sized_iqm_source_validates() {
-        for (r, a, format) in [
-            (1, 2, PixelFormat::Gray8),
-            (1, 0, PixelFormat::Gray16),
-            (2, 4, PixelFormat::Rgb8),
-            (8, 16, PixelFormat::Rgb8),
-        ] {
-            let focus = FocusParams {
-                dispersion_radius: r,
-                area_radius: a,
-            };
-            let config = StackConfig::new(9, 9, format, 3).with_focus(focus);
-            let src = iqm_source(&config.sweep_params());
-            let module = naga::front::wgsl::parse_str(&src).unwrap();
-            naga::valid::Validator::new(
-                naga::valid::ValidationFlags::all(),
-                naga::valid::Capabilities::empty(),
-            )
-            .validate(&module)
-            .unwrap();
-        }
-        // The paper's 3×3 / 5×5 window (the default is wider).
-        let src = iqm_source(
-            &StackConfig::new(9, 9, PixelFormat::Gray8, 3)
-                .with_focus(FocusParams::PAPER)
-                .sweep_params(),
-        );
-        for line in [
-            "const MAX_WR: u32 = 3u;",
-            "const MAX_WC: u32 = 10u;",
-            "const MAX_DC: u32 = 8u;",
-            "const MAX_WORDS: u32 = 3u;",
-            "const MAX_RING: u32 = 5u;",
-        ] {
-            assert!(src.lines().any(|l| l == line), "{line}");
-        }
     }
 }
