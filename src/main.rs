@@ -105,7 +105,16 @@ fn main() -> ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or(filter))
         .format_timestamp(None)
         .init();
+    // `--adapter NAME`: the adapter of the GPU backends, for the whole process.
+    let adapter = match &cli.command {
+        Command::Stack(args) => args.flags.adapter.as_deref(),
+        Command::Batch(args) => args.flags.adapter.as_deref(),
+        Command::Bench(args) => args.adapter.as_deref(),
+        _ => None,
+    };
+    let selected = cli::select_adapter(adapter);
     let result = match cli.command {
+        _ if selected.is_err() => selected,
         Command::Stack(args) => cli::stack::run(args),
         Command::Batch(args) => cli::batch::run(args),
         Command::Bench(args) => cli::bench::run(args),

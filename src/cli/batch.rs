@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
-use allfocus::gpu::{AutoPick, GpuContext, GpuOptions};
+use allfocus::gpu::{GpuContext, GpuOptions};
 use allfocus::{Backend, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -217,18 +217,18 @@ impl Engine {
             adapter: None,
             reason,
         };
-        let gpu = |ctx: GpuContext, reason: &str| Engine {
+        let gpu = |ctx: Arc<GpuContext>, reason: &str| Engine {
             backend: Backend::Gpu,
             adapter: Some(ctx.adapter_name()),
-            gpu: Some(Arc::new(ctx)),
+            gpu: Some(ctx),
             reason: reason.to_string(),
         };
         Ok(match backend {
             Backend::Cpu => cpu("requested".into()),
-            Backend::Gpu => gpu(GpuContext::new()?, "requested"),
-            Backend::Auto => match allfocus::gpu::auto_adapter() {
-                AutoPick::Hardware(ctx) => gpu(ctx, "auto: hardware GPU found"),
-                AutoPick::Cpu(reason) => cpu(reason),
+            Backend::Gpu => gpu(allfocus::gpu::shared_context()?, "requested"),
+            Backend::Auto => match allfocus::gpu::auto_context() {
+                Ok(ctx) => gpu(ctx, "auto: hardware GPU found"),
+                Err(reason) => cpu(reason),
             },
         })
     }

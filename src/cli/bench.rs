@@ -61,6 +61,10 @@ pub struct BenchArgs {
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// The GPU adapter: one whose name holds NAME, case-insensitively
+    /// (`allfocus info` lists them).
+    #[arg(long, value_name = "NAME")]
+    pub adapter: Option<String>,
 }
 
 #[derive(Debug, Serialize)]

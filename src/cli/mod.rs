@@ -49,6 +49,16 @@ impl From<BackendArg> for Backend {
     }
 }
 
+/// `--adapter NAME` of `stack`, `batch` and `bench`: the adapter the GPU
+/// backends use for the rest of the process ([`allfocus::gpu::select_adapter`]).
+pub fn select_adapter(name: Option<&str>) -> anyhow::Result<()> {
+    if let Some(name) = name {
+        let found = allfocus::gpu::select_adapter(name)?;
+        log::info!("--adapter {name}: {found}");
+    }
+    Ok(())
+}
+
 /// `cpu` / `gpu` / `auto`, as in the JSON outputs.
 pub fn backend_name(b: Backend) -> &'static str {
     match b {

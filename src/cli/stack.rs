@@ -64,6 +64,10 @@ pub struct StackFlags {
     /// The first input is the top plane (k = N−1), as in a down-sweep.
     #[arg(long)]
     pub descending: bool,
+    /// The GPU adapter of --backend gpu and auto: one whose name holds NAME,
+    /// case-insensitively (`allfocus info` lists them).
+    #[arg(long, value_name = "NAME")]
+    pub adapter: Option<String>,
 }
 
 impl StackFlags {

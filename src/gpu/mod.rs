@@ -32,12 +32,14 @@
 
 pub mod layout;
 mod shader;
+mod shared;
 mod stacker;
 pub mod twin;
 
 use crate::error::{Error, Result};
 
 pub use layout::{BandParams, BatchParams, PushParams};
+pub use shared::{auto_context, select_adapter, selected_adapter, shared_context};
 pub use stacker::GpuStacker;
 
 /// Options of the GPU backend.
@@ -88,9 +90,29 @@ fn rank(t: wgpu::DeviceType) -> u32 {
 }
 
 fn best_adapter() -> Option<wgpu::Adapter> {
-    adapters()
+    best_of(adapters())
+}
+
+/// The preferred adapter of `adapters` ([`rank`]).
+fn best_of(adapters: Vec<wgpu::Adapter>) -> Option<wgpu::Adapter> {
+    adapters
         .into_iter()
         .min_by_key(|a| rank(a.get_info().device_type))
+}
+
+/// Whether `query` is a case-insensitive substring of the adapter name
+/// `name` (as `allfocus info` lists it).
+fn name_matches(name: &str, query: &str) -> bool {
+    name.to_lowercase().contains(&query.to_lowercase())
+}
+
+/// Every adapter ([`adapters`]) whose name `selected` matches, or all of them.
+fn matching(selected: Option<&str>) -> Vec<wgpu::Adapter> {
+    let mut all = adapters();
+    if let Some(query) = selected {
+        all.retain(|a| name_matches(&a.get_info().name, query));
+    }
+    all
 }
 
 impl GpuContext {
@@ -156,27 +178,43 @@ pub enum AutoPick {
 /// set in the environment probes all the same (a GPU behind a device node
 /// not listed there).
 pub fn auto_adapter() -> AutoPick {
+    let selected = shared::selected_adapter();
+    match auto_candidate(selected.as_deref()) {
+        Ok(adapter) => match GpuContext::open(&adapter) {
+            Ok(ctx) => AutoPick::Hardware(ctx),
+            Err(e) => AutoPick::Cpu(format!(
+                "auto: {} could not be opened: {e}",
+                adapter.get_info().name
+            )),
+        },
+        Err(reason) => AutoPick::Cpu(reason),
+    }
+}
+
+/// The adapter `Auto` opens, among those `selected` names (see
+/// [`select_adapter`]), or why it runs on the CPU (see [`auto_adapter`]).
+fn auto_candidate(selected: Option<&str>) -> std::result::Result<wgpu::Adapter, String> {
     let probe_anyway = std::env::var_os("ALLFOCUS_PROBE_GPU").is_some();
     if cfg!(target_os = "linux") && !probe_anyway && gpu_device_nodes().is_empty() {
-        return AutoPick::Cpu(
+        return Err(
             "auto: no GPU device node on this machine, no /dev/dri/renderD*, /dev/nvidia* or /dev/dxg"
                 .into(),
         );
     }
-    let Some(adapter) = best_adapter() else {
-        return AutoPick::Cpu("auto: no GPU adapter found".into());
+    let Some(adapter) = best_of(matching(selected)) else {
+        return Err(match selected {
+            Some(name) => format!("auto: no GPU adapter matches \"{name}\""),
+            None => "auto: no GPU adapter found".into(),
+        });
     };
     let info = adapter.get_info();
     if info.device_type == wgpu::DeviceType::Cpu {
-        return AutoPick::Cpu(format!(
+        return Err(format!(
             "auto: only a software adapter ({}, {:?}) was found; the CPU path is about 14x faster on the same cores",
             info.name, info.backend
         ));
     }
-    match GpuContext::open(&adapter) {
-        Ok(ctx) => AutoPick::Hardware(ctx),
-        Err(e) => AutoPick::Cpu(format!("auto: {} could not be opened: {e}", info.name)),
-    }
+    Ok(adapter)
 }
 
 /// The device nodes through which a Linux process reaches a hardware GPU:

@@ -375,23 +375,24 @@ pub struct Stacker {
 impl Stacker {
     /// A stacker on the chosen backend. `Auto` takes a hardware GPU when one
     /// is found and the CPU otherwise (a software rasteriser such as lavapipe
-    /// is 10–25× slower than the CPU path on the same cores).
+    /// is 10–25× slower than the CPU path on the same cores). The GPU context
+    /// is the process's one for the adapter ([`crate::gpu::shared_context`],
+    /// [`crate::gpu::auto_context`]), shared by every stacker.
     pub fn new(config: StackConfig, backend: Backend) -> Result<Self> {
         config.validate()?;
         match backend {
             Backend::Cpu => Ok(Self::cpu_with_reason(config, "requested")),
             Backend::Gpu => {
-                let ctx = Arc::new(crate::gpu::GpuContext::new()?);
+                let ctx = crate::gpu::shared_context()?;
                 Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())
             }
-            Backend::Auto => match crate::gpu::auto_adapter() {
-                crate::gpu::AutoPick::Hardware(ctx) => {
-                    let mut s =
-                        Self::with_gpu(config, Arc::new(ctx), crate::gpu::GpuOptions::default())?;
+            Backend::Auto => match crate::gpu::auto_context() {
+                Ok(ctx) => {
+                    let mut s = Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())?;
                     s.choice.reason = "auto: hardware GPU found".into();
                     Ok(s)
                 }
-                crate::gpu::AutoPick::Cpu(reason) => Ok(Self::cpu_with_reason(config, &reason)),
+                Err(reason) => Ok(Self::cpu_with_reason(config, &reason)),
             },
         }
     }
