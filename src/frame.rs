@@ -41,6 +41,23 @@ impl PixelFormat {
             PixelFormat::Rgb8 => 2,
         }
     }
+
+    /// The format of a [`PixelFormat::code`].
+    pub fn from_code(code: u32) -> Option<PixelFormat> {
+        [PixelFormat::Gray8, PixelFormat::Gray16, PixelFormat::Rgb8]
+            .into_iter()
+            .find(|f| f.code() == code)
+    }
+
+    /// Bytes per pixel: 1, 2 (Gray16, in the machine's byte order in memory)
+    /// or 3.
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Gray8 => 1,
+            PixelFormat::Gray16 => 2,
+            PixelFormat::Rgb8 => 3,
+        }
+    }
 }
 
 /// Luma of an 8-bit RGB pixel, the integer BT.601 weights of DESIGN.md:

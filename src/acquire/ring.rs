@@ -17,11 +17,7 @@ use crate::frame::{Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 /// Bytes per pixel of a format in a camera buffer (Gray16: two bytes in the
 /// machine's native byte order).
 pub fn bytes_per_pixel(format: PixelFormat) -> usize {
-    match format {
-        PixelFormat::Gray8 => 1,
-        PixelFormat::Gray16 => 2,
-        PixelFormat::Rgb8 => 3,
-    }
+    format.bytes_per_pixel()
 }
 
 /// A camera's frame, borrowed: rows of `width` pixels, `stride` bytes apart

@@ -132,11 +132,13 @@ pub fn point_rows(sweep: &SweepParams, band: &BandParams) -> u32 {
 
 /// Bytes per pixel of a packed frame row.
 pub fn bytes_per_pixel(format: PixelFormat) -> u32 {
-    match format {
-        PixelFormat::Gray8 => 1,
-        PixelFormat::Gray16 => 2,
-        PixelFormat::Rgb8 => 3,
-    }
+    format.bytes_per_pixel() as u32
+}
+
+/// Bytes per pixel of a [`PixelFormat::code`] (`SweepParams::format`); 3 for
+/// a code of no format, as the shaders read it.
+pub(crate) fn bytes_per_pixel_code(code: u32) -> u32 {
+    PixelFormat::from_code(code).map_or(3, PixelFormat::bytes_per_pixel) as u32
 }
 
 fn round_up(v: u64, m: u64) -> u64 {

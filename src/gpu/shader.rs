@@ -8,6 +8,7 @@
 
 use std::fmt::Write;
 
+use super::layout::bytes_per_pixel_code;
 use crate::stack::SweepParams;
 
 /// The structs and constants every shader shares.
@@ -44,11 +45,7 @@ pub(super) fn source(shader: &str, constants: &[(&str, Value)]) -> String {
 /// compile the kernel ~4x slower).
 pub(super) fn iqm_constants(p: &SweepParams, narrow: bool) -> Vec<(&'static str, Value)> {
     let (r, a) = (p.dispersion_radius as i32, p.area_radius as i32);
-    let bpp = match p.format {
-        0 => 1,
-        1 => 2,
-        _ => 3,
-    };
+    let bpp = bytes_per_pixel_code(p.format) as i32;
     let (kmin, kmax) = ((-bpp * (a + r)) >> 2, (bpp * (4 + a + r) - 1) >> 2);
     let sizes = [
         ("MAX_WR", 2 * r + 1),

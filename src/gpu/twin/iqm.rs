@@ -121,14 +121,6 @@ impl IqmInvocation<'_> {
     }
 }
 
-pub(super) fn bytes_per_pixel_code(format: u32) -> u32 {
-    match format {
-        0 => 1,
-        1 => 2,
-        _ => 3,
-    }
-}
-
 pub(super) fn add4(a: [u32; 4], b: [u32; 4]) -> [u32; 4] {
     std::array::from_fn(|j| a[j].wrapping_add(b[j]))
 }

@@ -3,7 +3,6 @@
 // Index loops on purpose: they read like the WGSL beside them.
 #![allow(clippy::needless_range_loop)]
 
-use super::iqm::bytes_per_pixel_code;
 use crate::gpu::layout::*;
 use crate::stack::{SweepParams, UNKNOWN};
 
