@@ -489,8 +489,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn wavefront_of_32_rows_matches_the_spec_for_every_filter_mix() {
-        use crate::simd::Simd;
-        if !std::is_x86_feature_detected!("avx2") {
+        use crate::simd::{simd_level, Level, Simd};
+        let avx2 = simd_level().capped(Level::Avx2);
+        if avx2.level() != Level::Avx2 {
             eprintln!("skip: no AVX2, the wavefront is not used on this CPU");
             return;
         }
@@ -518,7 +519,7 @@ mod tests {
                     &want[..w],
                     &mut got,
                     &mut tmp,
-                    Simd::Avx2
+                    avx2
                 ));
                 assert_eq!(got, want[w..], "width {w}, kinds {kinds:?}");
             }
@@ -533,23 +534,17 @@ mod tests {
             &prev,
             &mut out,
             &mut tmp,
-            Simd::Avx2
+            avx2
         ));
         raw[5 * 10] = 5;
-        assert!(!wavefront::unfilter(
-            &raw,
-            &prev,
-            &mut out,
-            &mut tmp,
-            Simd::Avx2
-        ));
+        assert!(!wavefront::unfilter(&raw, &prev, &mut out, &mut tmp, avx2));
         raw[5 * 10] = 1;
         assert!(!wavefront::unfilter(
             &raw,
             &prev,
             &mut out,
             &mut tmp,
-            Simd::Baseline
+            Simd::BASELINE
         ));
         assert!(
             out.iter().all(|&b| b == 0),

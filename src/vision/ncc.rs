@@ -23,6 +23,7 @@
 
 use super::{invalid, is_empty, GrayImage, Rect};
 use crate::error::Result;
+use crate::simd::{simd_level, Level, Simd};
 use rayon::prelude::*;
 
 /// The NCC score of every placement of the template's top-left corner
@@ -232,36 +233,6 @@ fn integrals(src: &[u8], iw: usize, r: Rect) -> (Vec<u64>, Vec<u64>) {
     (s1, s2)
 }
 
-/// The vector extension the cross term is compiled for.
-#[derive(Debug, Clone, Copy)]
-enum Simd {
-    Baseline,
-    #[cfg(target_arch = "x86_64")]
-    Avx2Fma,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-/// The best the CPU has; `ALLFOCUS_SIMD=baseline|avx2|avx512` caps it (the
-/// variable the stacker honours too).
-fn simd_level() -> Simd {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let forced = std::env::var("ALLFOCUS_SIMD").ok();
-        let allow = |level: &str| forced.as_deref().is_none_or(|f| f == level);
-        if allow("avx512") && std::is_x86_feature_detected!("avx512f") {
-            return Simd::Avx512;
-        }
-        if allow("avx2")
-            && std::is_x86_feature_detected!("avx2")
-            && std::is_x86_feature_detected!("fma")
-        {
-            return Simd::Avx2Fma;
-        }
-    }
-    Simd::Baseline
-}
-
 /// a·b + c, fused or not: `f32::mul_add` is one instruction with FMA but a
 /// slow library call without it.
 trait Madd {
@@ -300,17 +271,23 @@ fn cross_rows(
     mw: usize,
     out: &mut [f32],
 ) {
-    match simd {
-        Simd::Baseline => cross_rows_generic::<Plain, 16>(img, stride, tmpl, tw, th, mw, out),
+    match simd.level() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: only chosen when the CPU reports AVX2 and FMA.
-        Simd::Avx2Fma => unsafe { cross_rows_avx2(img, stride, tmpl, tw, th, mw, out) },
+        // SAFETY: a `Simd` of level Avx512 is only made on CPUs that report
+        // AVX-512 F (and with it AVX2 and FMA).
+        Level::Avx512 => unsafe { cross_rows_avx512(img, stride, tmpl, tw, th, mw, out) },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: only chosen when the CPU reports AVX-512 F.
-        Simd::Avx512 => unsafe { cross_rows_avx512(img, stride, tmpl, tw, th, mw, out) },
+        // SAFETY: a `Simd` of level Avx2 is only made on CPUs that report
+        // AVX2, and `fma` only where they report FMA.
+        Level::Avx2 if simd.fma() => unsafe { cross_rows_avx2(img, stride, tmpl, tw, th, mw, out) },
+        _ => cross_rows_generic::<Plain, 16>(img, stride, tmpl, tw, th, mw, out),
     }
 }
 
+/// [`cross_rows`] compiled for AVX2 and FMA.
+///
+/// # Safety
+/// Only on CPUs that report AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -326,6 +303,10 @@ unsafe fn cross_rows_avx2(
     cross_rows_generic::<Fused, 32>(img, stride, tmpl, tw, th, mw, out)
 }
 
+/// [`cross_rows`] compiled for AVX-512 F.
+///
+/// # Safety
+/// Only on CPUs that report AVX-512 F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 #[allow(clippy::too_many_arguments)]

@@ -20,7 +20,7 @@
 
 use std::arch::x86_64::*;
 
-use crate::simd::Simd;
+use crate::simd::{Level, Simd};
 
 /// Rows undone together.
 pub const ROWS: usize = 32;
@@ -45,10 +45,11 @@ pub fn unfilter(
         return false;
     }
     let kinds: [u8; ROWS] = std::array::from_fn(|i| raw[i * stride]);
-    if kinds.iter().any(|&k| k > 4) || simd == Simd::Baseline {
+    if kinds.iter().any(|&k| k > 4) || simd.level() == Level::Baseline {
         return false;
     }
-    // SAFETY: `simd` has AVX2; the lengths were checked above.
+    // SAFETY: `simd` has AVX2 (a `Simd` above the baseline is only made on
+    // CPUs that have AVX2); the lengths were checked above.
     unsafe { unfilter_avx2(raw, prev, out, &kinds, scratch) };
     true
 }

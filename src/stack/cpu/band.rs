@@ -10,7 +10,7 @@ use super::lane::{Lane, Sample};
 use super::output::Pix;
 use super::select::{select_block, StateBlock};
 use super::BATCH;
-use crate::simd::Simd;
+use crate::simd::{Level, Simd};
 use crate::stack::Neighbour;
 
 /// A row band's share of the sweep state, and its scratch rows.
@@ -120,17 +120,21 @@ impl<L: Lane, P: Pix> Band<L, P> {
         slots: &[Slot<S>],
     ) {
         self.ensure_state(g);
-        match simd {
-            Simd::Baseline => self.process(g, slots),
+        match simd.level() {
+            Level::Baseline => self.process(g, slots),
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Simd::Avx2` is only detected on CPUs that report AVX2.
-            Simd::Avx2 => unsafe { self.process_avx2(g, slots) },
+            // SAFETY: a `Simd` of level Avx2 is only made on CPUs that report AVX2.
+            Level::Avx2 => unsafe { self.process_avx2(g, slots) },
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Simd::Avx512` is only detected on CPUs that report AVX-512 F and BW.
-            Simd::Avx512 => unsafe { self.process_avx512(g, slots) },
+            // SAFETY: a `Simd` of level Avx512 is only made on CPUs that report AVX-512 F and BW.
+            Level::Avx512 => unsafe { self.process_avx512(g, slots) },
         }
     }
 
+    /// [`Band::process`] compiled for AVX-512, with its hand-written kernels.
+    ///
+    /// # Safety
+    /// Only on CPUs that report AVX-512 F and BW.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx2")]
     pub(super) unsafe fn process_avx512<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {
@@ -138,6 +142,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
         unsafe { self.process_rows(g, slots, true) }
     }
 
+    /// [`Band::process`] compiled for AVX2.
+    ///
+    /// # Safety
+    /// Only on CPUs that report AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn process_avx2<S: Sample>(&mut self, g: Geometry, slots: &[Slot<S>]) {

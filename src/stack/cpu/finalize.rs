@@ -6,7 +6,7 @@ use super::band::Band;
 use super::kernel::{block, block_mut, Geometry, BLOCK};
 use super::lane::Lane;
 use super::output::{OutputsMut, Pix};
-use crate::simd::Simd;
+use crate::simd::{Level, Simd};
 use crate::stack::{
     depth_and_confidence, fast_ln, height_by_recip, peak_offset_from_logs, refined_offset,
     SweepParams, UNKNOWN,
@@ -22,17 +22,21 @@ impl<L: Lane, P: Pix> Band<L, P> {
         recip: u64,
         o: &mut OutputsMut<'_, P>,
     ) {
-        match simd {
-            Simd::Baseline => self.finalize(g, p, recip, o),
+        match simd.level() {
+            Level::Baseline => self.finalize(g, p, recip, o),
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Simd::Avx2` is only detected on CPUs that report AVX2.
-            Simd::Avx2 => unsafe { self.finalize_avx2(g, p, recip, o) },
+            // SAFETY: a `Simd` of level Avx2 is only made on CPUs that report AVX2.
+            Level::Avx2 => unsafe { self.finalize_avx2(g, p, recip, o) },
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Simd::Avx512` is only detected on CPUs that report AVX-512 F and BW.
-            Simd::Avx512 => unsafe { self.finalize_avx512(g, p, recip, o) },
+            // SAFETY: a `Simd` of level Avx512 is only made on CPUs that report AVX-512 F and BW.
+            Level::Avx512 => unsafe { self.finalize_avx512(g, p, recip, o) },
         }
     }
 
+    /// [`Band::finalize`] compiled for AVX-512.
+    ///
+    /// # Safety
+    /// Only on CPUs that report AVX-512 F and BW.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx2")]
     pub(super) unsafe fn finalize_avx512(
@@ -45,6 +49,10 @@ impl<L: Lane, P: Pix> Band<L, P> {
         self.finalize(g, p, recip, o)
     }
 
+    /// [`Band::finalize`] compiled for AVX2.
+    ///
+    /// # Safety
+    /// Only on CPUs that report AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn finalize_avx2(
