@@ -60,7 +60,8 @@ impl PixelFormat {
     }
 }
 
-/// Luma of an 8-bit RGB pixel, the integer BT.601 weights of DESIGN.md:
+/// Luma of an 8-bit RGB pixel, the integer BT.601 weights of docs/design.md
+/// ("Exact semantics of the core"):
 /// `Y = (77·R + 150·G + 29·B + 128) >> 8`.
 #[inline(always)]
 pub fn luma(r: u8, g: u8, b: u8) -> u8 {

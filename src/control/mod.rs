@@ -30,7 +30,8 @@
 //! z resolution d, adhesion of small spheres to the fingers), each a
 //! documented field of [`rig::RigParams`].
 //!
-//! Coordinates: x, y µm from the image's top-left corner (DESIGN.md); z µm
+//! Coordinates: x, y µm from the image's top-left corner (docs/design.md,
+//! "Scene geometry and coordinates"); z µm
 //! in the *world* frame of the rig, `z = z0 + z_sweep` where `z0` is the
 //! world height of the sweep's plane 0 ([`SweepData::z0_um`]), so that an
 //! adaptive SWING (paper B §5.2) does not move the controller's targets.

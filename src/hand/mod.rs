@@ -18,7 +18,8 @@
 //! - [`calib`]: paper A §V, the Jacobian calibration, re-projection and
 //!   instruction errors (Table I), commands through the inverse Jacobian.
 //!
-//! Coordinates: x, y µm from the image's top-left corner (DESIGN.md), z µm in
+//! Coordinates: x, y µm from the image's top-left corner (docs/design.md,
+//! "Scene geometry and coordinates"), z µm in
 //! the focus drive's frame (z of its focal plane); a [`Sweep`] turns the
 //! stack's plane-relative z into that frame.
 

@@ -2,9 +2,9 @@
 //! sweep's AIF and HEIGHT images and its focal stack (paper A §III.D, §V.A;
 //! paper B §3), and tracking over successive sweeps.
 //!
-//! Coordinates are those of the simulator's `truth.json` (DESIGN.md, "Scene
-//! geometry"): x, y in µm from the image's top-left corner, pixel centres at
-//! `(i + 0.5)·um_per_px`; z in µm above focal plane 0 (plane k at `k·d`,
+//! Coordinates are those of the simulator's `truth.json` (docs/design.md,
+//! "Scene geometry and coordinates"): x, y in µm from the image's top-left
+//! corner, pixel centres at `(i + 0.5)·um_per_px`; z in µm above focal plane 0 (plane k at `k·d`,
 //! `d = SWING/N`, paper B Eq. 2), the stacker's `depth_um` convention.
 //! Nothing here reads ground truth.
 //!
@@ -90,7 +90,8 @@ pub enum ZSource {
     Depth,
 }
 
-/// How the glass enters the image (DESIGN.md, "Scene geometry").
+/// How the glass enters the image (docs/design.md, "Scene geometry and
+/// coordinates").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Layout {

@@ -1,4 +1,4 @@
-//! The 3D scene under the microscope, in µm (DESIGN.md "Scene geometry and
+//! The 3D scene under the microscope, in µm (docs/design.md, "Scene geometry and
 //! coordinates"): x right and y down from the image's top-left corner, pixel
 //! centres at (i + 0.5)·um_per_px, z along the optical axis in µm above focal
 //! plane 0.

@@ -2,9 +2,9 @@
 //! arrive, `finish()` for the AIF image, the HEIGHT map and the rest, then go on
 //! with the next sweep on the same buffers.
 //!
-//! Selection (DESIGN.md, paper A §III.C): for every pixel, k* is the LOWEST plane
-//! whose IQM equals the maximum over the sweep, so results do not depend on the
-//! order frames arrive in. AIF(x,y) = I_{k*}(x,y). HEIGHT is paper B Eq. (1):
+//! Selection (docs/design.md, "Exact semantics of the core"; paper A §III.C):
+//! for every pixel, k* is the LOWEST plane whose IQM equals the maximum over
+//! the sweep, so results do not depend on the order frames arrive in. AIF(x,y) = I_{k*}(x,y). HEIGHT is paper B Eq. (1):
 //! `HEIGHT = floor(256·k*/N)`, with N planes over SWING µm, `d = SWING/N` (Eq. 2).
 //!
 //! Memory does not grow with N: the state is O(1) per pixel (best key, AIF pixel,
