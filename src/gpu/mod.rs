@@ -168,8 +168,11 @@ pub enum AutoPick {
     Cpu(String),
 }
 
-/// Picks a hardware GPU when there is one; a software adapter is slower than
-/// the CPU path on the same cores, so it yields [`AutoPick::Cpu`].
+/// Picks a hardware GPU when there is one (among the adapters
+/// [`select_adapter`] selected, if it was called); a software adapter is
+/// slower than the CPU path on the same cores, so it yields
+/// [`AutoPick::Cpu`]. It opens a context of its own each time; stackers use
+/// [`auto_context`], which probes once per process.
 ///
 /// On Linux a machine without a GPU device node (see [`gpu_device_nodes`])
 /// has no hardware adapter to find: the answer is the CPU, without loading

@@ -109,64 +109,26 @@ mod tests {
     fn check_layouts(module: &naga::Module) {
         let mut layouter = naga::proc::Layouter::default();
         layouter.update(module.to_ctx()).unwrap();
-        let push = offset_of!(BatchParams, frames);
-        let pad = offset_of!(BatchParams, _pad);
-        // (struct, size, [(member, offset)]).
+        // (struct, size, [(member, offset)]) of a Rust type.
         type Layout = (&'static str, usize, Vec<(&'static str, usize)>);
+        macro_rules! layout {
+            ($t:ident: $($f:ident),*) => {
+                (stringify!($t), size_of::<$t>(), vec![$((stringify!($f), offset_of!($t, $f))),*])
+            };
+        }
+        let mut batch: Layout = layout!(BatchParams: count, _pad, frames);
+        // `_pad: [u32; 3]` is three members in WGSL: a uniform array's stride is 16.
+        let pad = offset_of!(BatchParams, _pad);
+        batch.2.splice(
+            1..2,
+            [("_pad0", pad), ("_pad1", pad + 4), ("_pad2", pad + 8)],
+        );
         let expected: [Layout; 4] = [
-            (
-                "SweepParams",
-                size_of::<SweepParams>(),
-                vec![
-                    ("width", offset_of!(SweepParams, width)),
-                    ("height", offset_of!(SweepParams, height)),
-                    ("planes", offset_of!(SweepParams, planes)),
-                    ("format", offset_of!(SweepParams, format)),
-                    (
-                        "dispersion_radius",
-                        offset_of!(SweepParams, dispersion_radius),
-                    ),
-                    ("area_radius", offset_of!(SweepParams, area_radius)),
-                    ("plane_um", offset_of!(SweepParams, plane_um)),
-                    ("measure", offset_of!(SweepParams, measure)),
-                ],
-            ),
-            (
-                "BandParams",
-                size_of::<BandParams>(),
-                vec![
-                    ("y0", offset_of!(BandParams, y0)),
-                    ("rows", offset_of!(BandParams, rows)),
-                    ("py0", offset_of!(BandParams, py0)),
-                    ("seg_rows", offset_of!(BandParams, seg_rows)),
-                    ("stride", offset_of!(BandParams, stride)),
-                    ("row_words", offset_of!(BandParams, row_words)),
-                    ("slot_words", offset_of!(BandParams, slot_words)),
-                    ("iqm_words", offset_of!(BandParams, iqm_words)),
-                ],
-            ),
-            (
-                "PushParams",
-                size_of::<PushParams>(),
-                vec![
-                    ("plane", offset_of!(PushParams, plane)),
-                    ("inv_plane", offset_of!(PushParams, inv_plane)),
-                    ("neighbour", offset_of!(PushParams, neighbour)),
-                    ("slot", offset_of!(PushParams, slot)),
-                ],
-            ),
-            (
-                "BatchParams",
-                size_of::<BatchParams>(),
-                vec![
-                    ("count", offset_of!(BatchParams, count)),
-                    // `_pad: [u32; 3]`: a uniform array's stride is 16.
-                    ("_pad0", pad),
-                    ("_pad1", pad + 4),
-                    ("_pad2", pad + 8),
-                    ("frames", push),
-                ],
-            ),
+            layout!(SweepParams: width, height, planes, format, dispersion_radius,
+                area_radius, plane_um, measure),
+            layout!(BandParams: y0, rows, py0, seg_rows, stride, row_words, slot_words, iqm_words),
+            layout!(PushParams: plane, inv_plane, neighbour, slot),
+            batch,
         ];
         let mut seen = 0;
         for (handle, ty) in module.types.iter() {
