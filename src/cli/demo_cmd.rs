@@ -54,7 +54,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     // The evaluation needs the truth images too.
     let truth = sim::Truth::load(&sim_dir)?;
     let opts = StackOptions {
-        backend: args.backend.into(),
+        backend: args.backend,
         focus: FocusParams::default(),
         measure: Default::default(),
         swing_um: Some(truth.swing_um as f32),

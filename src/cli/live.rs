@@ -149,7 +149,7 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
     let opts = LiveOptions {
         fps: args.fps,
         seconds: args.seconds,
-        backend: args.backend.into(),
+        backend: args.backend,
         back_pressure: args.policy.into(),
         duplicates: args.duplicates.into(),
         ring_frames: args.ring,

@@ -29,25 +29,9 @@ use std::time::{Duration, Instant};
 use allfocus::Backend;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-/// `--backend` of `stack` and `demo`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum BackendArg {
-    /// A hardware GPU when there is one, else the CPU.
-    Auto,
-    Cpu,
-    /// The wgpu adapter, software (lavapipe) or not.
-    Gpu,
-}
-
-impl From<BackendArg> for Backend {
-    fn from(b: BackendArg) -> Backend {
-        match b {
-            BackendArg::Auto => Backend::Auto,
-            BackendArg::Cpu => Backend::Cpu,
-            BackendArg::Gpu => Backend::Gpu,
-        }
-    }
-}
+/// `--backend` of `stack`, `demo` and `live`: the library's [`Backend`]
+/// itself (`clap::ValueEnum` behind the `cli` feature).
+pub use allfocus::Backend as BackendArg;
 
 /// `--adapter NAME` of `stack`, `batch` and `bench`: the adapter the GPU
 /// backends use for the rest of the process ([`allfocus::gpu::select_adapter`]).

@@ -73,7 +73,7 @@ pub struct StackFlags {
 impl StackFlags {
     pub fn options(&self) -> StackOptions {
         StackOptions {
-            backend: self.backend.into(),
+            backend: self.backend,
             focus: FocusParams {
                 dispersion_radius: self.dispersion_radius,
                 area_radius: self.area_radius,

@@ -326,14 +326,16 @@ pub struct StackResult {
     pub confidence: Vec<f32>,
 }
 
-/// Which backend to run on.
+/// Which backend to run on (also the CLI's `--backend`, through
+/// `clap::ValueEnum` behind the `cli` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
-    /// A hardware GPU when there is one, else the CPU path.
+    /// A hardware GPU when there is one, else the CPU.
     Auto,
     Cpu,
-    /// The wgpu adapter, software or not.
+    /// The wgpu adapter, software (lavapipe) or not.
     Gpu,
 }
 
