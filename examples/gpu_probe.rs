@@ -25,15 +25,12 @@ fn main() -> Result<(), allfocus::Error> {
         area_radius: arg(5, 2),
     };
     let n = (size * size) as usize;
-    let mut seed = 1u64;
+    let mut rng = allfocus::sim::rng::Rng::new(1);
     let frames: Vec<Frame> = (0..planes)
         .map(|_| {
             let mut v = vec![0u8; n * format.channels()];
             for b in v.iter_mut() {
-                seed = seed
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                *b = (seed >> 56) as u8;
+                *b = (rng.next_u64() >> 56) as u8;
             }
             match format {
                 PixelFormat::Gray8 => Frame::gray8(size, size, v).unwrap(),

@@ -32,13 +32,8 @@ fn load(dir: &Path, name: &str) -> Option<GrayImage> {
 }
 
 fn texture(w: u32, h: u32) -> GrayImage {
-    let mut s = 7u64;
-    let noise = GrayImage::from_fn(w, h, |_, _| {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        image::Luma([(s >> 56) as u8])
-    });
+    let mut rng = allfocus::sim::rng::Rng::new(7);
+    let noise = GrayImage::from_fn(w, h, |_, _| image::Luma([(rng.next_u64() >> 56) as u8]));
     imageproc::filter::gaussian_blur_f32(&noise, 2.0)
 }
 

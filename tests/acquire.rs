@@ -15,6 +15,9 @@ use allfocus::acquire::{
 };
 use allfocus::{Backend, Error, Frame, PixelFormat, Pixels, StackConfig, StackResult, Stacker};
 
+mod common;
+use common::Rng;
+
 // ---------------------------------------------------------------------------
 // An allocator that counts allocations made by the current thread.
 
@@ -54,13 +57,8 @@ fn allocations() -> u64 {
 /// Deterministic noise frames whose contrast varies with the plane, so that
 /// every pixel has a clear best plane.
 fn frames(w: u32, h: u32, n: usize, format: PixelFormat, seed: u64) -> Vec<Frame> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut next = move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        s
-    };
+    let mut rng = Rng::new(seed);
+    let mut next = move || rng.next_u64();
     let px = (w * h) as usize;
     (0..n)
         .map(|k| {

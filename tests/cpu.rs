@@ -9,6 +9,9 @@ use allfocus::stack::reference::stack_reference;
 use allfocus::{Backend, Error, FocusParams, Frame, FrameView, PixelFormat, StackConfig, Stacker};
 use proptest::prelude::*;
 
+mod common;
+use common::{noise_gray8, Draw, Rng};
+
 fn gray(w: u32, h: u32, v: &[u8]) -> Frame {
     Frame::gray8(w, h, v.to_vec()).unwrap()
 }
@@ -123,13 +126,8 @@ fn frames_strategy() -> impl Strategy<Value = (StackConfig, Vec<Frame>)> {
         any::<u64>(),
     )
         .prop_map(|(w, h, n, format, r, a, levels, seed)| {
-            let mut state = seed | 1;
-            let mut next = move || {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                state
-            };
+            let mut rng = Rng::new(seed);
+            let mut next = move || rng.next_u64();
             // `levels` 0 gives flat frames full of ties, 1 a few grey levels, 2 full range.
             let sample = |x: u64| -> u16 {
                 match levels {
@@ -201,10 +199,9 @@ proptest! {
         let up: Vec<usize> = (0..n).collect();
         let down: Vec<usize> = (0..n).rev().collect();
         let mut shuffled = up.clone();
-        let mut st = shuffle_seed;
+        let mut rng = Rng::new(shuffle_seed);
         for i in (1..n).rev() {
-            st = st.wrapping_mul(6364136223846793005).wrapping_add(1);
-            shuffled.swap(i, (st >> 33) as usize % (i + 1));
+            shuffled.swap(i, rng.below(i as u64 + 1) as usize);
         }
         let cases = [("up", &up, 0), ("down", &down, 0), ("shuffled", &shuffled, 0),
             ("up, flushed between pushes", &up, shuffle_seed | 1)];
@@ -270,18 +267,8 @@ fn consecutive_sweeps_reuse_state_cleanly() {
 
 /// Noise frames for the batch tests: `n` planes of `w`×`h` Gray8.
 fn noise(w: u32, h: u32, n: usize) -> Vec<Frame> {
-    let mut st = 0x2545_f491_4f6c_dd1du64;
-    (0..n)
-        .map(|_| {
-            let v: Vec<u8> = (0..w * h)
-                .map(|_| {
-                    st = st.wrapping_mul(6364136223846793005).wrapping_add(1);
-                    (st >> 56) as u8
-                })
-                .collect();
-            gray(w, h, &v)
-        })
-        .collect()
+    let mut rng = Rng::new(0x2545_f491_4f6c_dd1d);
+    (0..n).map(|_| noise_gray8(w, h, &mut rng)).collect()
 }
 
 #[test]
@@ -497,13 +484,8 @@ fn measures_that_overflow_are_refused() {
 /// proptests above draw those cases only now and then.
 #[test]
 fn gray8_every_simd_level_equals_reference() {
-    let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = move || {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        seed
-    };
+    let mut rng = Rng::new(0x9e37_79b9_7f4a_7c15);
+    let mut next = move || rng.next_u64();
     for (w, h) in [(1, 1), (63, 17), (65, 3), (130, 40)] {
         for r in [1, 2] {
             for a in [0, 1, 2, 3, 7, 15, 16] {

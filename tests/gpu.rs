@@ -11,6 +11,9 @@ use allfocus::gpu::{GpuContext, GpuOptions, GpuStacker};
 use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker};
 use proptest::prelude::*;
 
+mod common;
+use common::{Draw, Rng};
+
 fn ctx() -> Option<Arc<GpuContext>> {
     static CTX: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
     let ctx = CTX.get_or_init(|| GpuContext::new().map(Arc::new).map_err(|e| e.to_string()));
@@ -26,28 +29,15 @@ fn ctx() -> Option<Arc<GpuContext>> {
     }
 }
 
-/// A small deterministic generator (tests must not depend on the clock).
-struct Lcg(u64);
-
-impl Lcg {
-    fn next(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 33) as u32
-    }
-}
-
 /// Random frames with flat patches (ties everywhere) and few grey levels
 /// (frequent equal IQMs across planes), or full-range noise.
 fn frames(w: u32, h: u32, format: PixelFormat, n: usize, seed: u64, levels: u32) -> Vec<Frame> {
-    let mut rng = Lcg(seed);
+    let mut rng = Rng::new(seed);
     let len = (w * h) as usize * format.channels();
     let max = format.max_value();
     (0..n)
         .map(|_| {
-            let flat = rng.next().is_multiple_of(3);
+            let flat = rng.next_u32().is_multiple_of(3);
             let step = (max / levels.max(1)).max(1);
             let v: Vec<u32> = (0..len)
                 .map(|i| {
@@ -55,7 +45,7 @@ fn frames(w: u32, h: u32, format: PixelFormat, n: usize, seed: u64, levels: u32)
                     if flat && x < w / 2 {
                         step
                     } else {
-                        (rng.next() % (levels + 1)) * step
+                        (rng.next_u32() % (levels + 1)) * step
                     }
                 })
                 .collect();
@@ -197,9 +187,9 @@ fn orders(n: usize, seed: u64) -> [Vec<usize>; 3] {
     let up: Vec<usize> = (0..n).collect();
     let down: Vec<usize> = (0..n).rev().collect();
     let mut shuffled = up.clone();
-    let mut rng = Lcg(seed);
+    let mut rng = Rng::new(seed);
     for i in (1..n).rev() {
-        shuffled.swap(i, rng.next() as usize % (i + 1));
+        shuffled.swap(i, rng.next_u32() as usize % (i + 1));
     }
     [up, down, shuffled]
 }

@@ -12,17 +12,11 @@ use allfocus::locate::Geometry;
 use allfocus::sim::{self, Scene, SimConfig, SimStack};
 use allfocus::{Backend, Error, Frame, StackResult};
 
+mod common;
+use common::{noise_gray8, Rng};
+
 fn noise_frame(w: u32, h: u32, seed: u64) -> Frame {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let data = (0..w * h)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 56) as u8
-        })
-        .collect();
-    Frame::gray8(w, h, data).unwrap()
+    noise_gray8(w, h, &mut Rng::new(seed))
 }
 
 #[test]

@@ -5,36 +5,18 @@ use allfocus::frame::Frame;
 use allfocus::vision::*;
 use allfocus::Error;
 
+mod common;
+use common::{Draw, Rng};
+
 // ---------------------------------------------------------------------------
 // Helpers: a small deterministic generator and drawing.
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        // xorshift64*
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n
-    }
-    /// Roughly normal, mean 0, sd 1 (sum of 12 uniforms).
-    fn gauss(&mut self) -> f64 {
-        (0..12)
-            .map(|_| (self.next() >> 11) as f64 / (1u64 << 53) as f64)
-            .sum::<f64>()
-            - 6.0
-    }
-}
 
 fn filled(w: u32, h: u32, v: u8) -> GrayImage {
     GrayImage::from_pixel(w, h, image::Luma([v]))
 }
 
 fn random_image(w: u32, h: u32, seed: u64) -> GrayImage {
-    let mut r = Rng(seed | 1);
+    let mut r = Rng::new(seed);
     GrayImage::from_fn(w, h, |_, _| image::Luma([r.below(256) as u8]))
 }
 
@@ -71,9 +53,11 @@ fn draw_rect(img: &mut GrayImage, x0: u32, y0: u32, x1: u32, y1: u32, v: u8) {
 }
 
 fn add_noise(img: &mut GrayImage, sd: f64, seed: u64) {
-    let mut r = Rng(seed | 1);
+    let mut r = Rng::new(seed);
     for p in img.iter_mut() {
-        *p = (*p as f64 + sd * r.gauss()).round().clamp(0.0, 255.0) as u8;
+        *p = (*p as f64 + sd * f64::from(r.gauss()))
+            .round()
+            .clamp(0.0, 255.0) as u8;
     }
 }
 
@@ -227,7 +211,7 @@ fn naive_morph(img: &GrayImage, r: i64, erode: bool) -> GrayImage {
 #[test]
 fn erode_dilate_match_the_definition() {
     for seed in 1..5u64 {
-        let mut r = Rng(seed);
+        let mut r = Rng::new(seed);
         let img = GrayImage::from_fn(23, 17, |_, _| {
             image::Luma([if r.below(3) > 0 { 255 } else { 0 }])
         });
@@ -300,7 +284,7 @@ fn naive_labels(img: &GrayImage, eight: bool) -> Vec<u32> {
 #[test]
 fn components_match_flood_fill() {
     for seed in 1..6u64 {
-        let mut r = Rng(seed);
+        let mut r = Rng::new(seed);
         let img = GrayImage::from_fn(41, 29, |_, _| {
             image::Luma([if r.below(5) < 2 {
                 1 + r.below(255) as u8
@@ -632,13 +616,13 @@ fn canny_agrees_with_imageproc() {
 
 #[test]
 fn fit_line_recovers_known_lines() {
-    let mut r = Rng(5);
+    let mut r = Rng::new(5);
     for angle in [0.0f64, 17.0, 45.0, 90.0, 133.0] {
         let (c, s) = (angle.to_radians().cos(), angle.to_radians().sin());
         let pts: Vec<[f64; 2]> = (0..200)
             .map(|i| {
                 let t = i as f64 * 0.5 - 50.0;
-                let e = 0.3 * r.gauss();
+                let e = 0.3 * f64::from(r.gauss());
                 [10.0 + t * c - e * s, 20.0 + t * s + e * c]
             })
             .collect();
@@ -669,8 +653,11 @@ fn fit_linear_is_ordinary_least_squares() {
             && f.rms_residual < 1e-12
     );
     // Against the closed form on noisy data: residuals orthogonal to 1 and x.
-    let mut r = Rng(9);
-    let ys: Vec<f64> = xs.iter().map(|x| 1.0 + 0.5 * x + r.gauss()).collect();
+    let mut r = Rng::new(9);
+    let ys: Vec<f64> = xs
+        .iter()
+        .map(|x| 1.0 + 0.5 * x + f64::from(r.gauss()))
+        .collect();
     let f = fit_linear(&xs, &ys).unwrap();
     let res: Vec<f64> = xs.iter().zip(&ys).map(|(x, y)| y - f.at(*x)).collect();
     assert!(res.iter().sum::<f64>().abs() < 1e-9);
