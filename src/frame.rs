@@ -41,9 +41,27 @@ impl PixelFormat {
             PixelFormat::Rgb8 => 2,
         }
     }
+
+    /// The format of a [`PixelFormat::code`].
+    pub fn from_code(code: u32) -> Option<PixelFormat> {
+        [PixelFormat::Gray8, PixelFormat::Gray16, PixelFormat::Rgb8]
+            .into_iter()
+            .find(|f| f.code() == code)
+    }
+
+    /// Bytes per pixel: 1, 2 (Gray16, in the machine's byte order in memory)
+    /// or 3.
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Gray8 => 1,
+            PixelFormat::Gray16 => 2,
+            PixelFormat::Rgb8 => 3,
+        }
+    }
 }
 
-/// Luma of an 8-bit RGB pixel, the integer BT.601 weights of DESIGN.md:
+/// Luma of an 8-bit RGB pixel, the integer BT.601 weights of docs/design.md
+/// ("Exact semantics of the core"):
 /// `Y = (77·R + 150·G + 29·B + 128) >> 8`.
 #[inline(always)]
 pub fn luma(r: u8, g: u8, b: u8) -> u8 {

@@ -42,14 +42,7 @@ fn planes_pushed_unwarped(stacker: &Stacker) -> bool {
 }
 
 fn frame_bytes(f: &Frame) -> usize {
-    f.width() as usize
-        * f.height() as usize
-        * f.format().channels()
-        * if f.format() == PixelFormat::Gray16 {
-            2
-        } else {
-            1
-        }
+    f.width() as usize * f.height() as usize * f.format().bytes_per_pixel()
 }
 
 #[derive(Debug, clap::Args)]
@@ -116,12 +109,16 @@ pub struct StackFlags {
     /// in summary.json and align.json; coordinates stay the reference's).
     #[arg(long)]
     pub crop: bool,
+    /// The GPU adapter of --backend gpu and auto: one whose name holds NAME,
+    /// case-insensitively (`allfocus info` lists them).
+    #[arg(long, value_name = "NAME")]
+    pub adapter: Option<String>,
 }
 
 impl StackFlags {
     pub fn options(&self) -> StackOptions {
         StackOptions {
-            backend: self.backend.into(),
+            backend: self.backend,
             focus: FocusParams {
                 dispersion_radius: self.dispersion_radius,
                 area_radius: self.area_radius,

@@ -2,9 +2,9 @@
 //! arrive, `finish()` for the AIF image, the HEIGHT map and the rest, then go on
 //! with the next sweep on the same buffers.
 //!
-//! Selection (DESIGN.md, paper A §III.C): for every pixel, k* is the LOWEST plane
-//! whose IQM equals the maximum over the sweep, so results do not depend on the
-//! order frames arrive in. AIF(x,y) = I_{k*}(x,y). HEIGHT is paper B Eq. (1):
+//! Selection (docs/design.md, "Exact semantics of the core"; paper A §III.C):
+//! for every pixel, k* is the LOWEST plane whose IQM equals the maximum over
+//! the sweep, so results do not depend on the order frames arrive in. AIF(x,y) = I_{k*}(x,y). HEIGHT is paper B Eq. (1):
 //! `HEIGHT = floor(256·k*/N)`, with N planes over SWING µm, `d = SWING/N` (Eq. 2).
 //!
 //! Memory does not grow with N: the state is O(1) per pixel (best key, AIF pixel,
@@ -326,14 +326,16 @@ pub struct StackResult {
     pub confidence: Vec<f32>,
 }
 
-/// Which backend to run on.
+/// Which backend to run on (also the CLI's `--backend`, through
+/// `clap::ValueEnum` behind the `cli` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
-    /// A hardware GPU when there is one, else the CPU path.
+    /// A hardware GPU when there is one, else the CPU.
     Auto,
     Cpu,
-    /// The wgpu adapter, software or not.
+    /// The wgpu adapter, software (lavapipe) or not.
     Gpu,
 }
 
@@ -375,23 +377,24 @@ pub struct Stacker {
 impl Stacker {
     /// A stacker on the chosen backend. `Auto` takes a hardware GPU when one
     /// is found and the CPU otherwise (a software rasteriser such as lavapipe
-    /// is 10–25× slower than the CPU path on the same cores).
+    /// is 10–25× slower than the CPU path on the same cores). The GPU context
+    /// is the process's one for the adapter ([`crate::gpu::shared_context`],
+    /// [`crate::gpu::auto_context`]), shared by every stacker.
     pub fn new(config: StackConfig, backend: Backend) -> Result<Self> {
         config.validate()?;
         match backend {
             Backend::Cpu => Ok(Self::cpu_with_reason(config, "requested")),
             Backend::Gpu => {
-                let ctx = Arc::new(crate::gpu::GpuContext::new()?);
+                let ctx = crate::gpu::shared_context()?;
                 Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())
             }
-            Backend::Auto => match crate::gpu::auto_adapter() {
-                crate::gpu::AutoPick::Hardware(ctx) => {
-                    let mut s =
-                        Self::with_gpu(config, Arc::new(ctx), crate::gpu::GpuOptions::default())?;
+            Backend::Auto => match crate::gpu::auto_context() {
+                Ok(ctx) => {
+                    let mut s = Self::with_gpu(config, ctx, crate::gpu::GpuOptions::default())?;
                     s.choice.reason = "auto: hardware GPU found".into();
                     Ok(s)
                 }
-                crate::gpu::AutoPick::Cpu(reason) => Ok(Self::cpu_with_reason(config, &reason)),
+                Err(reason) => Ok(Self::cpu_with_reason(config, &reason)),
             },
         }
     }
