@@ -388,6 +388,8 @@ pub fn align_pair(
         }
     }
     let fit = fit.expect("a pyramid has at least one level");
+    let base = &template.levels[0].plane;
+    plausible(&m, base.width as f64, base.height as f64)?;
     let identity_score =
         correlation(&template.levels[0], &image.levels[0], &Transform::IDENTITY).unwrap_or(0.0);
     Ok(PairFit {
@@ -436,6 +438,21 @@ pub fn significant(identity_score: f64, score: f64) -> bool {
 /// [`significant`]'s factor.
 pub const SIGNIFICANCE: f64 = 1.5;
 
+/// Neighbour planes of a focal stack differ by a few percent of scale, a
+/// degree of rotation and some tens of pixels at most; a fit far beyond
+/// (10 % scale, 5°, a quarter of the frame) matched something else (frames
+/// that are not a focal stack, or a plane with nothing to align on).
+fn plausible(m: &Transform, w: f64, h: f64) -> Result<(), PairFailure> {
+    let (scale, rotation, (tx, ty)) = m.decompose(w, h);
+    if (scale - 1.0).abs() > 0.1 || rotation.abs() > 5.0 || tx.hypot(ty) > 0.25 * w.max(h) {
+        return Err(PairFailure(format!(
+            "implausible between neighbour planes: scale {scale:.3}, rotation {rotation:.2}°, shift {:.1} px",
+            tx.hypot(ty)
+        )));
+    }
+    Ok(())
+}
+
 /// A quick look at one level only, from the identity, a few iterations: the
 /// pair's transform at that level, or why it failed. `auto` uses it to tell
 /// a stack that does not move from one that does.
@@ -447,6 +464,7 @@ pub fn quick_pair(
     let (t, i) = (Level::new(template.clone()), Level::new(image.clone()));
     let identity_score = correlation(&t, &i, &Transform::IDENTITY).unwrap_or(0.0);
     let (transform, score, converged) = ecc_level(&t, &i, model, Transform::IDENTITY, 6, 0.005)?;
+    plausible(&transform, template.width as f64, template.height as f64)?;
     Ok(PairFit {
         transform,
         score,

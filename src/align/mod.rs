@@ -288,6 +288,35 @@ impl Alignment {
         }
     }
 
+    /// Every plane still (identity), as `auto` records a stack it could not
+    /// align.
+    pub fn still(width: u32, height: u32, n: usize, plane_of: &dyn Fn(usize) -> usize) -> Self {
+        let mut planes: Vec<PlaneAlignment> = (0..n)
+            .map(|i| PlaneAlignment {
+                plane: plane_of(i),
+                matrix: Transform::IDENTITY.m,
+                scale: 1.0,
+                rotation_deg: 0.0,
+                translation_px: [0.0, 0.0],
+                score: 0.0,
+                converged: false,
+                failure: Some("not aligned".into()),
+            })
+            .collect();
+        planes.sort_by_key(|p| p.plane);
+        Alignment {
+            model: AlignModel::Similarity,
+            reference: n / 2,
+            width,
+            height,
+            reduction: 1,
+            planes,
+            max_corner_shift_px: 0.0,
+            auto_shift_px: 0.0,
+            common_rect: [0, 0, width, height],
+        }
+    }
+
     /// Whether `auto` warps: some plane moves a corner by
     /// [`AUTO_THRESHOLD_PX`] or more (pairs below [`PAIR_DEADBAND_PX`] taken
     /// as still).

@@ -192,12 +192,12 @@ pub struct AlignSummary {
     pub failed_planes: Vec<usize>,
     /// `--crop`'s rectangle `[x, y, width, height]` in reference pixels.
     pub crop: Option<[u32; 4]>,
-    /// Estimation and warping.
-    pub time_s: f64,
 }
 
 #[derive(Debug, Serialize)]
 pub struct Timings {
+    /// Estimating the alignment and warping the frames.
+    pub align_s: f64,
     /// Choosing and initialising the backend (adapter probe, pipelines).
     pub setup_s: f64,
     /// Waiting for decoded frames (they are decoded ahead, on the pool).
@@ -577,6 +577,8 @@ pub fn stack_to_dir_with(
     }
     drop(progress);
     let mut quick_shift = None;
+    // `auto` could not align the stack: it goes unwarped.
+    let mut return_unaligned = false;
     if mode == AlignMode::Auto {
         let t = Instant::now();
         let shift = align::quick_pair_shift(
@@ -602,16 +604,27 @@ pub fn stack_to_dir_with(
                 .map(|f| align::reduce(f, reduction))
                 .collect();
         }
-        let a = align::estimate(
+        let estimated = align::estimate(
             &reduced,
             &plane_of,
             config.width,
             config.height,
             reduction,
             &opts.align,
-        )?;
+        );
         drop(reduced);
         align_time += t.elapsed();
+        let a = match estimated {
+            Ok(a) => a,
+            // `auto` never fails a stack it cannot align: it stacks it as
+            // it is, as before alignment existed.
+            Err(Error::InvalidParameter(why)) if mode == AlignMode::Auto => {
+                eprintln!("warning: {why}: stacked without alignment");
+                return_unaligned = true;
+                align::Alignment::still(config.width, config.height, n, &plane_of)
+            }
+            Err(e) => return Err(e.into()),
+        };
         for p in a.planes.iter().filter(|p| p.failure.is_some()) {
             eprintln!(
                 "warning: plane {} could not be aligned ({}): it takes its neighbour's transform",
@@ -623,9 +636,10 @@ pub fn stack_to_dir_with(
     } else {
         None
     };
-    let warped = alignment
-        .as_ref()
-        .is_some_and(|a| mode == AlignMode::On || a.moves());
+    let warped = !return_unaligned
+        && alignment
+            .as_ref()
+            .is_some_and(|a| mode == AlignMode::On || a.moves());
     if warped {
         let a = alignment.as_ref().expect("estimated");
         if push_now && planes_pushed_unwarped(&stacker) {
@@ -731,9 +745,9 @@ pub fn stack_to_dir_with(
                     .map(|p| p.plane)
                     .collect(),
                 crop,
-                time_s: align_time.as_secs_f64(),
             },
             timings: Timings {
+                align_s: align_time.as_secs_f64(),
                 setup_s: setup.as_secs_f64(),
                 decode_s: decode.as_secs_f64(),
                 compute_s: compute.as_secs_f64(),
