@@ -73,27 +73,11 @@ pub fn natural_cmp(a: &str, b: &str) -> Ordering {
 /// takes with [`DiscoverOptions::all_files`]).
 /// A directory without any is an [`Error::Decode`] naming it.
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut files: Vec<(String, PathBuf)> = Vec::new();
-    for entry in fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
-        let entry = entry.map_err(|e| Error::io(dir, e))?;
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let path = entry.path();
-        if name.starts_with('.') || !is_image_path(&path) || !path.is_file() {
-            continue;
-        }
-        files.push((name, path));
-    }
-    if files.is_empty() {
-        return Err(Error::Decode {
-            path: dir.to_path_buf(),
-            message: format!(
-                "the directory holds no image files ({})",
-                IMAGE_EXTENSIONS.join(", ")
-            ),
-        });
-    }
-    files.sort_by(|a, b| natural_cmp(&a.0, &b.0));
-    Ok(files.into_iter().map(|(_, p)| p).collect())
+    let all = DiscoverOptions {
+        all_files: true,
+        ..DiscoverOptions::default()
+    };
+    Ok(discover(dir, &all)?.files)
 }
 
 mod colormap;

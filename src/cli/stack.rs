@@ -95,8 +95,8 @@ pub struct StackFlags {
     pub strict: bool,
     /// Align the frames before stacking (focus breathing, drift, rotation):
     /// auto estimates and warps only if some plane moves a corner by 0.5 px
-    /// or more; on always warps; none does neither.
-    #[arg(long, value_name = "MODE", default_value = "auto")]
+    /// or more; on always warps; none (the default for now) does neither.
+    #[arg(long, value_name = "MODE", default_value = "none")]
     pub align: AlignMode,
     /// What the alignment may find: translation, similarity (shift,
     /// rotation, scale) or affine.
@@ -709,7 +709,12 @@ pub fn stack_to_dir_with(
     fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let written = (|| {
         let mut staged = stage_outputs(out, &result, pipeline.serial_encode)?;
-        if let Some(a) = &alignment {
+        // align.json when the frames were warped (or `--align on`): a stack
+        // `auto` left as it was gets exactly the outputs it got before.
+        if let Some(a) = alignment
+            .as_ref()
+            .filter(|_| warped || mode == AlignMode::On)
+        {
             staged.push(stage_json(&out.join(ALIGN_JSON), a)?);
         }
         let encode_s = t.elapsed().as_secs_f64();
