@@ -35,10 +35,9 @@
 //! caller can write several files and rename them together.
 
 use std::cmp::Ordering;
-use std::fs;
 use std::path::{Path, PathBuf};
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 #[cfg(test)]
 use crate::frame::Frame;
 #[cfg(test)]
