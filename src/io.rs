@@ -97,7 +97,9 @@ pub use staging::{commit_staged, stage, stage_bytes, tmp_path, write_atomic, Sta
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::Error;
     use crate::frame::PixelFormat;
+    use std::fs;
 
     fn pattern8(w: u32, h: u32, seed: u32) -> Frame {
         let data = (0..w * h)

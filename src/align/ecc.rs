@@ -111,6 +111,46 @@ impl Pyramid {
     }
 }
 
+/// Running sums of template values t and image values i over the samples,
+/// for their zero-mean norms and correlation.
+#[derive(Default, Clone, Copy)]
+struct Moments {
+    n: f64,
+    st: f64,
+    si: f64,
+    stt: f64,
+    sii: f64,
+    sti: f64,
+}
+
+impl Moments {
+    #[inline(always)]
+    fn add(&mut self, t: f64, i: f64) {
+        self.n += 1.0;
+        self.st += t;
+        self.si += i;
+        self.stt += t * t;
+        self.sii += i * i;
+        self.sti += t * i;
+    }
+
+    /// `‖t − t̄‖²`, `‖i − ī‖²` and `(t − t̄)·(i − ī)`.
+    fn centred(&self) -> (f64, f64, f64) {
+        let (mt, mi) = (self.st / self.n, self.si / self.n);
+        (
+            self.stt - self.n * mt * mt,
+            self.sii - self.n * mi * mi,
+            self.sti - self.n * mt * mi,
+        )
+    }
+
+    /// The correlation coefficient; `None` without samples or contrast.
+    fn correlation(&self) -> Option<f64> {
+        let (tt, ii, ti) = self.centred();
+        (self.n > 0.0 && tt * ii > 0.0).then(|| ti / (tt * ii).sqrt())
+    }
+}
+
 /// Level `k + 1` → level `k` coordinates: `x_k = 2·x_{k+1} + 0.5`.
 fn finer() -> Transform {
     Transform {
@@ -223,7 +263,7 @@ fn ecc_level_n<const NP: usize>(
         let mut ip = [0.0f64; NP];
         let mut tp = [0.0f64; NP];
         let mut sj = [0.0f64; NP];
-        let (mut n, mut st, mut si, mut stt, mut sii, mut sti) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut mo = Moments::default();
         let mut g = [0.0f64; NP];
         for y in (margin..h - margin).step_by(s) {
             for x in (margin..w - margin).step_by(s) {
@@ -245,14 +285,10 @@ fn ecc_level_n<const NP: usize>(
                     tp[a] += g[a] * tv;
                     sj[a] += g[a];
                 }
-                n += 1.0;
-                st += tv;
-                si += iv;
-                stt += tv * tv;
-                sii += iv * iv;
-                sti += tv * iv;
+                mo.add(tv, iv);
             }
         }
+        let n = mo.n;
         let total = ((h - 2 * margin).div_ceil(s) * (w - 2 * margin).div_ceil(s)) as f64;
         if n < 64.0 || n < 0.25 * total {
             return Err(PairFailure(format!(
@@ -262,12 +298,10 @@ fn ecc_level_n<const NP: usize>(
         }
         let hm = DMatrix::<f64>::from_fn(np, np, |a, b| hm[a.min(b)][a.max(b)]);
         // Zero-mean image and template: Jᵀ(i − ī) = Jᵀi − ī·ΣJ.
-        let (mt, mi) = (st / n, si / n);
+        let (mt, mi) = (mo.st / n, mo.si / n);
         let ip = DVector::<f64>::from_fn(np, |a, _| ip[a] - sj[a] * mi);
         let tp = DVector::<f64>::from_fn(np, |a, _| tp[a] - sj[a] * mt);
-        let i_norm2 = sii - n * mi * mi;
-        let t_norm2 = stt - n * mt * mt;
-        let corr = sti - n * mt * mi;
+        let (t_norm2, i_norm2, corr) = mo.centred();
         if !(i_norm2 > 1e-9 * n && t_norm2 > 1e-9 * n) {
             return Err(PairFailure("a plane has no contrast to align on".into()));
         }
@@ -312,26 +346,15 @@ fn seed_shift(t: &Gray, i: &Gray, radius: isize) -> (f64, f64) {
             if x1 - x0 < w / 2 || y1 - y0 < h / 2 {
                 continue;
             }
-            let (mut n, mut st, mut si, mut stt, mut sii, mut sti) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+            let mut mo = Moments::default();
             for y in y0..y1 {
                 for x in x0..x1 {
                     let tv = t.at(x as usize, y as usize) as f64;
                     let iv = i.at((x + dx) as usize, (y + dy) as usize) as f64;
-                    n += 1.0;
-                    st += tv;
-                    si += iv;
-                    stt += tv * tv;
-                    sii += iv * iv;
-                    sti += tv * iv;
+                    mo.add(tv, iv);
                 }
             }
-            let cov = sti - st * si / n;
-            let var = (stt - st * st / n) * (sii - si * si / n);
-            let score = if var > 0.0 {
-                cov / var.sqrt()
-            } else {
-                f64::MIN
-            };
+            let score = mo.correlation().unwrap_or(f64::MIN);
             // Ties go to the smaller shift.
             let tie = (dx.abs() + dy.abs()) < best.1.abs() + best.2.abs();
             if score > best.0 + 1e-12 || ((score - best.0).abs() <= 1e-12 && tie) {
@@ -406,24 +429,16 @@ fn correlation(t: &Level, i: &Level, m: &Transform) -> Option<f64> {
     let (w, h) = (t.plane.width, t.plane.height);
     let s = stride(w * h);
     let margin = 2.min(w / 4).min(h / 4);
-    let (mut n, mut st, mut si, mut stt, mut sii, mut sti) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut mo = Moments::default();
     for y in (margin..h - margin).step_by(s) {
         for x in (margin..w - margin).step_by(s) {
             let (u, v) = m.apply(x as f64, y as f64);
-            let Some([iv, _, _]) = i.sample3(u, v) else {
-                continue;
-            };
-            let (tv, iv) = (t.plane.at(x, y) as f64, iv as f64);
-            n += 1.0;
-            st += tv;
-            si += iv;
-            stt += tv * tv;
-            sii += iv * iv;
-            sti += tv * iv;
+            if let Some([iv, _, _]) = i.sample3(u, v) {
+                mo.add(t.plane.at(x, y) as f64, iv as f64);
+            }
         }
     }
-    let var = (stt - st * st / n) * (sii - si * si / n);
-    (n > 0.0 && var > 0.0).then(|| (sti - st * si / n) / var.sqrt())
+    mo.correlation()
 }
 
 /// Whether moving by a transform explains the pair better than leaving it

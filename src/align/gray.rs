@@ -35,18 +35,27 @@ impl Gray {
     /// its centre at full-size pixel `factor·i + (factor−1)/2`. 16-bit
     /// frames are scaled to the 8-bit range.
     pub fn reduced(frame: &Frame, factor: usize) -> Self {
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
         match frame.pixels() {
-            Pixels::Gray8(v) => Self::reduce_by(frame, factor, |i| v[i] as f32),
-            Pixels::Gray16(v) => Self::reduce_by(frame, factor, |i| v[i] as f32 * (1.0 / 257.0)),
-            Pixels::Rgb8(v) => Self::reduce_by(frame, factor, |i| {
+            Pixels::Gray8(v) => Self::reduce_by(w, h, factor, |i| v[i] as f32),
+            Pixels::Gray16(v) => Self::reduce_by(w, h, factor, |i| v[i] as f32 * (1.0 / 257.0)),
+            Pixels::Rgb8(v) => Self::reduce_by(w, h, factor, |i| {
                 luma(v[3 * i], v[3 * i + 1], v[3 * i + 2]) as f32
             }),
         }
     }
 
-    fn reduce_by(frame: &Frame, factor: usize, value: impl Fn(usize) -> f32) -> Self {
+    /// This plane averaged over `factor`×`factor` blocks, with the centre
+    /// convention of [`Gray::reduced`] (reducing by f₁ and then f₂ equals
+    /// reducing by f₁·f₂).
+    pub fn block_reduced(&self, factor: usize) -> Self {
+        Self::reduce_by(self.width, self.height, factor, |i| self.data[i])
+    }
+
+    /// A `w`×`h` plane of `value(index)` averaged over `factor`×`factor`
+    /// blocks, the far remainder left out.
+    fn reduce_by(w: usize, h: usize, factor: usize, value: impl Fn(usize) -> f32) -> Self {
         let f = factor.max(1);
-        let (w, h) = (frame.width() as usize, frame.height() as usize);
         let (rw, rh) = ((w / f).max(1), (h / f).max(1));
         let (fx, fy) = (f.min(w), f.min(h));
         let mut out = Gray::new(rw, rh);
@@ -64,29 +73,6 @@ impl Gray {
             }
             for (o, s) in out.data[j * rw..(j + 1) * rw].iter_mut().zip(&sums) {
                 *o = s * norm;
-            }
-        }
-        out
-    }
-
-    /// This plane averaged over `factor`×`factor` blocks, with the centre
-    /// convention of [`Gray::reduced`] (reducing by f₁ and then f₂ equals
-    /// reducing by f₁·f₂).
-    pub fn block_reduced(&self, factor: usize) -> Self {
-        let f = factor.max(1);
-        let (rw, rh) = ((self.width / f).max(1), (self.height / f).max(1));
-        let (fx, fy) = (f.min(self.width), f.min(self.height));
-        let mut out = Gray::new(rw, rh);
-        let norm = 1.0 / (fx * fy) as f32;
-        for j in 0..rh {
-            for i in 0..rw {
-                let mut s = 0.0;
-                for y in j * fy..(j + 1) * fy {
-                    s += self.data[y * self.width + i * fx..y * self.width + (i + 1) * fx]
-                        .iter()
-                        .sum::<f32>();
-                }
-                out.data[j * rw + i] = s * norm;
             }
         }
         out

@@ -103,6 +103,21 @@ pub const QUICK_SIDE: usize = 96;
 /// stacks, which do not move), and would otherwise add up over a long sweep.
 pub const PAIR_DEADBAND_PX: f64 = 0.2;
 
+/// `auto` leaves frames smaller than this (px, either side) alone: too few
+/// pixels to tell a motion from a change of contrast (on the 120×20 test
+/// frames whose bands change contrast from plane to plane it "found" one).
+pub const AUTO_MIN_SIDE: u32 = 64;
+
+/// The mode a stack of `n` planes of `width`×`height` runs in: alignment
+/// needs two planes, and `auto` frames of [`AUTO_MIN_SIDE`] px or more.
+pub fn effective_mode(mode: AlignMode, n: usize, width: u32, height: u32) -> AlignMode {
+    match mode {
+        _ if n < 2 => AlignMode::None,
+        AlignMode::Auto if width.min(height) < AUTO_MIN_SIDE => AlignMode::None,
+        m => m,
+    }
+}
+
 /// A 2×3 affine map, reference pixel → frame pixel: `(u, v) = M·(x, y, 1)`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Transform {

@@ -122,20 +122,27 @@ fn taps(t: &Tables, x: usize, y: usize) -> ([usize; 4], [u32; 4]) {
     );
     let (u, v) = (u.clamp(0, wmax), v.clamp(0, hmax));
     let (x0, y0) = ((u >> FRAC_BITS) as usize, (v >> FRAC_BITS) as usize);
-    let (fx, fy) = ((u & (ONE - 1)) as u32, (v & (ONE - 1)) as u32);
     let x1 = (x0 + 1).min(p.src_width as usize - 1);
     let y1 = (y0 + 1).min(p.src_height as usize - 1);
     let sw = p.src_width as usize;
-    let one = ONE as u32;
     (
         [y0 * sw + x0, y0 * sw + x1, y1 * sw + x0, y1 * sw + x1],
-        [
-            (one - fx) * (one - fy),
-            fx * (one - fy),
-            (one - fx) * fy,
-            fx * fy,
-        ],
+        weights(u, v),
     )
+}
+
+/// The bilinear weights of a fixed-point coordinate's fractions, summing
+/// to 2¹⁶: top-left, top-right, bottom-left, bottom-right.
+#[inline(always)]
+fn weights(u: i32, v: i32) -> [u32; 4] {
+    let (fx, fy) = ((u & (ONE - 1)) as u32, (v & (ONE - 1)) as u32);
+    let one = ONE as u32;
+    [
+        (one - fx) * (one - fy),
+        fx * (one - fy),
+        (one - fx) * fy,
+        fx * fy,
+    ]
 }
 
 /// The weighted sum of four samples, rounded: `(Σ w·v + 2¹⁵) >> 16`.
@@ -211,14 +218,7 @@ fn rows<T: Sample, const C: usize>(src: &[T], dst: &mut [T], w: usize, t: &Table
             if u >= 0 && v >= 0 && x0 + 1 < sw && y0 + 1 < sh {
                 // Inside: the four taps without clamping (the same values
                 // `taps` gives there).
-                let (fx, fy) = ((u & (ONE - 1)) as u32, (v & (ONE - 1)) as u32);
-                let one = ONE as u32;
-                let wt = [
-                    (one - fx) * (one - fy),
-                    fx * (one - fy),
-                    (one - fx) * fy,
-                    fx * fy,
-                ];
+                let wt = weights(u, v);
                 let top = &src[(y0 * sw + x0) * C..(y0 * sw + x0 + 2) * C];
                 let bottom = &src[((y0 + 1) * sw + x0) * C..((y0 + 1) * sw + x0 + 2) * C];
                 for c in 0..C {

@@ -60,10 +60,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         swing_um: Some(truth.swing_um as f32),
         descending: truth.direction == sim::Direction::Down,
         discovery: Default::default(),
-        align: allfocus::align::AlignOptions {
-            mode: allfocus::align::AlignMode::None,
-            ..Default::default()
-        },
+        align: Default::default(),
         crop: false,
     };
     let done = stack_to_dir(&frames, out, &opts)?;

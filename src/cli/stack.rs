@@ -36,11 +36,6 @@ pub const ALIGN_JSON: &str = "align.json";
 /// ones are decoded again (their reduced planes stay at most 1 MB each).
 const KEEP_FRAME_BYTES: usize = 1 << 20;
 
-/// Whether the stacker holds frames of a sweep not finished.
-fn planes_pushed_unwarped(stacker: &Stacker) -> bool {
-    stacker.planes_pushed() > 0
-}
-
 fn frame_bytes(f: &Frame) -> usize {
     f.width() as usize * f.height() as usize * f.format().bytes_per_pixel()
 }
@@ -95,8 +90,9 @@ pub struct StackFlags {
     pub strict: bool,
     /// Align the frames before stacking (focus breathing, drift, rotation):
     /// auto estimates and warps only if some plane moves a corner by 0.5 px
-    /// or more; on always warps; none (the default for now) does neither.
-    #[arg(long, value_name = "MODE", default_value = "none")]
+    /// or more (frames of at least 64×64 px); on always warps; none does
+    /// neither.
+    #[arg(long, value_name = "MODE", default_value = "auto")]
     pub align: AlignMode,
     /// What the alignment may find: translation, similarity (shift,
     /// rotation, scale) or affine.
@@ -500,11 +496,7 @@ pub fn stack_to_dir_with(
     // grey plane for the estimation (and, when small, itself for pass 2);
     // without alignment, or with `auto` (which warps only if the planes
     // move), frames are pushed as they come.
-    let mode = if n >= 2 {
-        opts.align.mode
-    } else {
-        AlignMode::None
-    };
+    let mode = align::effective_mode(opts.align.mode, n, config.width, config.height);
     let estimating = mode != AlignMode::None;
     let push_now = mode != AlignMode::On;
     // Whether the frames are still pushed as they come (`auto` stops once
@@ -535,8 +527,8 @@ pub fn stack_to_dir_with(
             ));
         }
         if estimating {
-            // `auto` first takes a quick look at small planes; the full
-            // estimation's planes come from the kept frames, or from here.
+            // The estimation's plane; `auto` first takes a quick look at
+            // a smaller one.
             let t = Instant::now();
             let r = align::reduce(&f, reduction);
             if mode == AlignMode::Auto {
@@ -556,9 +548,7 @@ pub fn stack_to_dir_with(
                     speculate = false;
                 }
             }
-            if !keep {
-                reduced.push(r);
-            }
+            reduced.push(r);
             align_time += t.elapsed();
         }
         if push_now && speculate {
@@ -598,12 +588,6 @@ pub fn stack_to_dir_with(
     let still = quick_shift.is_some_and(|s| s < align::PAIR_DEADBAND_PX);
     let alignment = if estimating && !still {
         let t = Instant::now();
-        if keep {
-            reduced = kept_frames
-                .par_iter()
-                .map(|f| align::reduce(f, reduction))
-                .collect();
-        }
         let estimated = align::estimate(
             &reduced,
             &plane_of,
@@ -642,7 +626,7 @@ pub fn stack_to_dir_with(
             .is_some_and(|a| mode == AlignMode::On || a.moves());
     if warped {
         let a = alignment.as_ref().expect("estimated");
-        if push_now && planes_pushed_unwarped(&stacker) {
+        if push_now && stacker.planes_pushed() > 0 {
             // `auto` pushed frames as they were: that sweep is dropped.
             let t = Instant::now();
             stacker.finish()?;
