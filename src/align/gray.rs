@@ -37,10 +37,23 @@ impl Gray {
     pub fn reduced(frame: &Frame, factor: usize) -> Self {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
         match frame.pixels() {
-            Pixels::Gray8(v) => Self::reduce_by(w, h, factor, |i| v[i] as f32),
-            Pixels::Gray16(v) => Self::reduce_by(w, h, factor, |i| v[i] as f32 * (1.0 / 257.0)),
-            Pixels::Rgb8(v) => Self::reduce_by(w, h, factor, |i| {
-                luma(v[3 * i], v[3 * i + 1], v[3 * i + 2]) as f32
+            Pixels::Gray8(v) => Self::reduce_rows(w, h, factor, |y, row| {
+                for (o, &p) in row.iter_mut().zip(&v[y * w..(y + 1) * w]) {
+                    *o = p as f32;
+                }
+            }),
+            Pixels::Gray16(v) => Self::reduce_rows(w, h, factor, |y, row| {
+                for (o, &p) in row.iter_mut().zip(&v[y * w..(y + 1) * w]) {
+                    *o = p as f32 * (1.0 / 257.0);
+                }
+            }),
+            Pixels::Rgb8(v) => Self::reduce_rows(w, h, factor, |y, row| {
+                for (o, p) in row
+                    .iter_mut()
+                    .zip(v[3 * y * w..3 * (y + 1) * w].chunks_exact(3))
+                {
+                    *o = luma(p[0], p[1], p[2]) as f32;
+                }
             }),
         }
     }
@@ -49,31 +62,29 @@ impl Gray {
     /// convention of [`Gray::reduced`] (reducing by f₁ and then f₂ equals
     /// reducing by f₁·f₂).
     pub fn block_reduced(&self, factor: usize) -> Self {
-        Self::reduce_by(self.width, self.height, factor, |i| self.data[i])
+        let w = self.width;
+        Self::reduce_rows(w, self.height, factor, |y, row| {
+            row.copy_from_slice(&self.data[y * w..(y + 1) * w])
+        })
     }
 
-    /// A `w`×`h` plane of `value(index)` averaged over `factor`×`factor`
-    /// blocks, the far remainder left out.
-    fn reduce_by(w: usize, h: usize, factor: usize, value: impl Fn(usize) -> f32) -> Self {
+    /// A `w`×`h` plane, whose row y `row(y, buf)` writes into `buf`, averaged
+    /// over `factor`×`factor` blocks, the far remainder left out.
+    fn reduce_rows(w: usize, h: usize, factor: usize, row: impl Fn(usize, &mut [f32])) -> Self {
         let f = factor.max(1);
         let (rw, rh) = ((w / f).max(1), (h / f).max(1));
         let (fx, fy) = (f.min(w), f.min(h));
         let mut out = Gray::new(rw, rh);
         let norm = 1.0 / (fx * fy) as f32;
-        let mut sums = vec![0.0f32; rw];
-        for j in 0..rh {
-            sums.iter_mut().for_each(|s| *s = 0.0);
+        let mut buf = vec![0.0f32; w];
+        for (j, out_row) in out.data.chunks_exact_mut(rw).enumerate() {
             for y in j * fy..(j + 1) * fy {
-                let row = y * w;
-                for (i, s) in sums.iter_mut().enumerate() {
-                    for x in i * fx..(i + 1) * fx {
-                        *s += value(row + x);
-                    }
+                row(y, &mut buf);
+                for (o, block) in out_row.iter_mut().zip(buf.chunks_exact(fx)) {
+                    *o += block.iter().sum::<f32>();
                 }
             }
-            for (o, s) in out.data[j * rw..(j + 1) * rw].iter_mut().zip(&sums) {
-                *o = s * norm;
-            }
+            out_row.iter_mut().for_each(|o| *o *= norm);
         }
         out
     }

@@ -95,7 +95,7 @@ pub const AUTO_THRESHOLD_PX: f64 = 0.5;
 pub const MAX_SIDE: usize = 512;
 
 /// `auto`'s quick look works on planes reduced to at most this long side.
-pub const QUICK_SIDE: usize = 96;
+pub const QUICK_SIDE: usize = 64;
 
 /// A neighbour pair whose transform moves no corner this far (px) counts
 /// as still in `auto`'s decision: the estimate's own bias between planes of

@@ -527,12 +527,17 @@ pub fn stack_to_dir_with(
             ));
         }
         if estimating {
-            // The estimation's plane; `auto` first takes a quick look at
-            // a smaller one.
+            // `auto` first takes a quick look at small planes. The
+            // estimation's planes are made here from frames that are not
+            // kept, and only when needed from kept ones: most stacks `auto`
+            // sees do not move.
             let t = Instant::now();
-            let r = align::reduce(&f, reduction);
+            let r = (!keep).then(|| align::reduce(&f, reduction));
             if mode == AlignMode::Auto {
-                quick.push(r.block_reduced(quick_reduction / reduction));
+                quick.push(match &r {
+                    Some(r) => r.block_reduced(quick_reduction / reduction),
+                    None => align::reduce(&f, quick_reduction),
+                });
                 // A stack that moves at its first pair already will be
                 // warped: stop pushing frames as they are.
                 if i == 1
@@ -548,7 +553,7 @@ pub fn stack_to_dir_with(
                     speculate = false;
                 }
             }
-            reduced.push(r);
+            reduced.extend(r);
             align_time += t.elapsed();
         }
         if push_now && speculate {
@@ -588,6 +593,12 @@ pub fn stack_to_dir_with(
     let still = quick_shift.is_some_and(|s| s < align::PAIR_DEADBAND_PX);
     let alignment = if estimating && !still {
         let t = Instant::now();
+        if keep {
+            reduced = kept_frames
+                .par_iter()
+                .map(|f| align::reduce(f, reduction))
+                .collect();
+        }
         let estimated = align::estimate(
             &reduced,
             &plane_of,
