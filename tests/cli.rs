@@ -41,6 +41,13 @@ fn allfocus(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// [`allfocus`], which must succeed.
+fn allfocus_ok(args: &[&str]) -> Output {
+    let o = allfocus(args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
 fn path_str(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -788,14 +795,13 @@ fn folder_inputs_are_read_as_a_numbered_series() {
     check_outputs(&out, "aif.png", PixelFormat::Gray8, |b| b);
 
     let all = tmp.path().join("all");
-    let o = allfocus(&[
+    allfocus_ok(&[
         "stack",
         path_str(&dir),
         "--all-files",
         "--out",
         path_str(&all),
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(summary(&all)["planes"], 7);
 
     // A second series of the same size: an error naming both.
@@ -812,7 +818,7 @@ fn folder_inputs_are_read_as_a_numbered_series() {
         &["stack", path_str(&dir), "--out", path_str(&two)],
         &two,
     );
-    let o = allfocus(&[
+    allfocus_ok(&[
         "stack",
         path_str(&dir),
         "--series",
@@ -820,13 +826,12 @@ fn folder_inputs_are_read_as_a_numbered_series() {
         "--out",
         path_str(&two),
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(summary(&two)["series"][0], "t#.png");
 
     // A gap: a warning, and with --strict an error.
     fs::remove_file(dir.join("t3.png")).unwrap();
     let gap = tmp.path().join("gap");
-    let o = allfocus(&[
+    let o = allfocus_ok(&[
         "stack",
         path_str(&dir),
         "--series",
@@ -834,7 +839,6 @@ fn folder_inputs_are_read_as_a_numbered_series() {
         "--out",
         path_str(&gap),
     ]);
-    assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("missing: 3"));
     let strict = tmp.path().join("strict");
     assert_fails(
@@ -853,7 +857,7 @@ fn folder_inputs_are_read_as_a_numbered_series() {
 }
 
 fn eval_json(sim: &Path, res: &Path) -> Value {
-    let o = allfocus(&[
+    let o = allfocus_ok(&[
         "eval",
         "--truth",
         path_str(sim),
@@ -861,7 +865,6 @@ fn eval_json(sim: &Path, res: &Path) -> Value {
         path_str(res),
         "--json",
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
@@ -879,16 +882,14 @@ fn alignment_recovers_known_motion_and_leaves_still_stacks_alone() {
         ];
         args.extend_from_slice(motion);
         args.extend_from_slice(&["--out", path_str(&dir)]);
-        let o = allfocus(&args);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        allfocus_ok(&args);
         dir
     };
     let stack = |input: &Path, out: &str, extra: &[&str]| {
         let out = tmp.path().join(out);
         let mut args = vec!["stack", path_str(input), "--out", path_str(&out)];
         args.extend_from_slice(extra);
-        let o = allfocus(&args);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        allfocus_ok(&args);
         out
     };
     let moving = sim(
@@ -958,8 +959,7 @@ fn alignment_recovers_known_motion_and_leaves_still_stacks_alone() {
 
     // `align` writes the aligned frames and the same transforms.
     let dir = tmp.path().join("frames");
-    let o = allfocus(&["align", path_str(&moving), "--out", path_str(&dir)]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    allfocus_ok(&["align", path_str(&moving), "--out", path_str(&dir)]);
     assert!(dir.join("aligned_000.png").is_file() && dir.join("aligned_029.png").is_file());
     let b: Value =
         serde_json::from_str(&fs::read_to_string(dir.join("align.json")).unwrap()).unwrap();
