@@ -34,6 +34,7 @@ pub mod gpu;
 pub mod hand;
 pub mod io;
 pub mod locate;
+pub mod output;
 mod pool;
 pub mod sim;
 mod simd;

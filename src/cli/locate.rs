@@ -21,7 +21,9 @@ use allfocus::{Backend, FocusParams, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::stack::{simulated_stack, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
+use allfocus::output::{AIF_PNG, AIF_TIF, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
+
+use super::stack::simulated_stack;
 
 pub const LOCATE_JSON: &str = "locate.json";
 pub const OVERLAY_PNG: &str = "overlay.png";
@@ -161,7 +163,7 @@ fn load_result_folder(dir: &Path, args: &LocateArgs) -> Result<Sweep> {
         .swing
         .or_else(|| summary["parameters"]["swing_um"].as_f64())
         .context("summary.json has no SWING: pass --swing")?;
-    let aif_path = [super::stack::AIF_PNG, super::stack::AIF_TIF]
+    let aif_path = [AIF_PNG, AIF_TIF]
         .iter()
         .map(|n| dir.join(n))
         .find(|p| p.is_file())

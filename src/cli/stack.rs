@@ -3,34 +3,25 @@
 //! summary. All outputs are written under temporary names and renamed into
 //! place together at the end, so a failed run leaves none of them behind.
 
-use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use allfocus::align::{self, AlignMode, AlignModel, AlignOptions};
 use allfocus::focus::FocusMeasure;
-use allfocus::io::{self, DiscoverOptions, FrameSource, Staged};
+use allfocus::io::{DiscoverOptions, FrameSource};
+use allfocus::output::{self, WriteOptions};
 use allfocus::{
-    Backend, Error, FocusParams, Frame, FrameView, PixelFormat, PixelSlice, StackConfig,
-    StackResult, Stacker,
+    Backend, Error, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker,
 };
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use rayon::prelude::*;
-use serde::Serialize;
 
 use super::{backend_name, BackendArg, Progress};
 
-/// Output file names.
-pub const AIF_PNG: &str = "aif.png";
-/// The AIF of 16-bit input, kept at 16 bits.
-pub const AIF_TIF: &str = "aif.tif";
-pub const HEIGHT_PNG: &str = "height.png";
-pub const INDEX_PNG: &str = "index.png";
-pub const DEPTH_TIF: &str = "depth.tif";
-pub const CONFIDENCE_TIF: &str = "confidence.tif";
-pub const SUMMARY_JSON: &str = "summary.json";
-/// Every plane's transform, when the frames' alignment was estimated.
-pub const ALIGN_JSON: &str = "align.json";
+/// `summary.json`'s schema lives in the library ([`allfocus::output`]), with
+/// the names of the output files.
+pub use allfocus::output::Summary;
+use allfocus::output::{AlignSummary, Parameters, PlaneFile, Timings};
 
 /// Frames up to this size are kept between the alignment's two passes; larger
 /// ones are decoded again (their reduced planes stay at most 1 MB each).
@@ -152,92 +143,6 @@ pub struct StackOptions {
     pub align: AlignOptions,
     /// Writes only the rectangle every aligned plane covers.
     pub crop: bool,
-}
-
-#[derive(Debug, Serialize)]
-pub struct Parameters {
-    pub measure: FocusMeasure,
-    pub dispersion_radius: u32,
-    pub area_radius: u32,
-    pub swing_um: f32,
-    pub plane_um: f32,
-    pub descending: bool,
-}
-
-/// `summary.json`'s `alignment`.
-#[derive(Debug, Serialize)]
-pub struct AlignSummary {
-    pub mode: AlignMode,
-    pub model: AlignModel,
-    /// `--align-reference` as given (null: the middle plane).
-    pub reference_requested: Option<usize>,
-    /// Whether `--crop` was given.
-    pub crop_requested: bool,
-    /// The reference plane k; null when nothing was estimated.
-    pub reference: Option<usize>,
-    /// Whether transforms were estimated (align.json written).
-    pub estimated: bool,
-    /// `auto`'s quick look: the largest corner shift between neighbours
-    /// (px); below 0.2 px the stack counts as still and is not estimated
-    /// further.
-    pub quick_pair_shift_px: Option<f64>,
-    /// Whether the frames were warped before stacking.
-    pub warped: bool,
-    pub max_corner_shift_px: Option<f64>,
-    /// Planes that could not be aligned (they took a neighbour's transform).
-    pub failed_planes: Vec<usize>,
-    /// `--crop`'s rectangle `[x, y, width, height]` in reference pixels.
-    pub crop: Option<[u32; 4]>,
-}
-
-#[derive(Debug, Serialize)]
-pub struct Timings {
-    /// Estimating the alignment and warping the frames.
-    pub align_s: f64,
-    /// Choosing and initialising the backend (adapter probe, pipelines).
-    pub setup_s: f64,
-    /// Waiting for decoded frames (they are decoded ahead, on the pool).
-    pub decode_s: f64,
-    /// Pushing the frames and finishing the sweep.
-    pub compute_s: f64,
-    /// Encoding and writing the outputs (not yet synced).
-    pub encode_s: f64,
-    /// From the start to the outputs written; their sync and rename follow.
-    pub total_s: f64,
-}
-
-/// The content of `summary.json`.
-#[derive(Debug, Serialize)]
-pub struct Summary {
-    pub width: u32,
-    pub height: u32,
-    pub planes: usize,
-    pub format: PixelFormat,
-    /// `cpu` or `gpu`.
-    pub backend: &'static str,
-    /// The GPU adapter's name; null on the CPU.
-    pub adapter: Option<String>,
-    pub backend_reason: String,
-    pub parameters: Parameters,
-    pub alignment: AlignSummary,
-    pub timings: Timings,
-    /// The input files, in input order (one entry for a multi-page TIFF).
-    pub inputs: Vec<String>,
-    /// Every plane k (0 … N−1) and the file (or `FILE page P`) it came from.
-    pub plane_files: Vec<PlaneFile>,
-    /// Images of folder inputs left out: not in the folder's numbered series.
-    pub skipped: Vec<String>,
-    /// The numbered series of each folder input, `PREFIX#SUFFIX`.
-    pub series: Vec<String>,
-    /// The files written, relative to the output directory.
-    pub outputs: Vec<String>,
-}
-
-/// One plane of `summary.json`'s `plane_files`.
-#[derive(Debug, Serialize)]
-pub struct PlaneFile {
-    pub plane: usize,
-    pub file: String,
 }
 
 /// What a successful run produced.
@@ -699,97 +604,88 @@ pub fn stack_to_dir_with(
         None => result,
     };
 
-    let t = Instant::now();
-    let created = !out.exists();
-    fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let written = (|| {
-        let mut staged = stage_outputs(out, &result, pipeline.serial_encode)?;
-        // align.json when the frames were warped (or `--align on`): a stack
-        // `auto` left as it was gets exactly the outputs it got before.
-        if let Some(a) = alignment
-            .as_ref()
-            .filter(|_| warped || mode == AlignMode::On)
-        {
-            staged.push(stage_json(&out.join(ALIGN_JSON), a)?);
+    // align.json when the frames were warped (or `--align on`): a stack
+    // `auto` left as it was gets exactly the outputs it got before.
+    let align_json = alignment
+        .as_ref()
+        .filter(|_| warped || mode == AlignMode::On);
+    let summary = Summary {
+        width: result.width,
+        height: result.height,
+        planes: n,
+        format: result.aif.format(),
+        backend: backend_name(choice.backend),
+        adapter: choice.adapter.clone(),
+        backend_reason: choice.reason.clone(),
+        parameters: Parameters {
+            measure: opts.measure,
+            dispersion_radius: opts.focus.dispersion_radius,
+            area_radius: opts.focus.area_radius,
+            swing_um,
+            plane_um: config.plane_um(),
+            descending: opts.descending,
+        },
+        alignment: AlignSummary {
+            mode: opts.align.mode,
+            model: opts.align.model,
+            reference_requested: opts.align.reference,
+            crop_requested: opts.crop,
+            reference: alignment.as_ref().map(|a| a.reference),
+            estimated: alignment.is_some(),
+            quick_pair_shift_px: quick_shift,
+            warped,
+            max_corner_shift_px: alignment.as_ref().map(|a| a.max_corner_shift_px),
+            failed_planes: alignment
+                .iter()
+                .flat_map(|a| a.planes.iter().filter(|p| p.failure.is_some()))
+                .map(|p| p.plane)
+                .collect(),
+            crop,
+        },
+        timings: Timings {
+            align_s: align_time.as_secs_f64(),
+            setup_s: setup.as_secs_f64(),
+            decode_s: decode.as_secs_f64(),
+            compute_s: compute.as_secs_f64(),
+            encode_s: 0.0,
+            total_s: start.elapsed().as_secs_f64(),
+        },
+        inputs: source
+            .inputs()
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect(),
+        plane_files,
+        skipped: skipped_files(&source),
+        series: source
+            .discoveries()
+            .iter()
+            .filter_map(|d| d.pattern())
+            .collect(),
+        // Set by `write_stack`: the files it writes, and the time it takes
+        // (added to the total).
+        outputs: Vec::new(),
+    };
+    let write = WriteOptions {
+        serial: pipeline.serial_encode,
+        sync: pipeline.sync,
+    };
+    let (summary, files) = match output::write_stack(out, &result, align_json, summary, write) {
+        Ok(written) => written,
+        // The one error on `out` itself: it could not be created.
+        Err(Error::Io { path, source }) if path == out => {
+            return Err(
+                anyhow::Error::new(source).context(format!("cannot create {}", out.display()))
+            )
         }
-        let encode_s = t.elapsed().as_secs_f64();
-        let summary = Summary {
-            width: result.width,
-            height: result.height,
-            planes: n,
-            format: result.aif.format(),
-            backend: backend_name(choice.backend),
-            adapter: choice.adapter.clone(),
-            backend_reason: choice.reason.clone(),
-            parameters: Parameters {
-                measure: opts.measure,
-                dispersion_radius: opts.focus.dispersion_radius,
-                area_radius: opts.focus.area_radius,
-                swing_um,
-                plane_um: config.plane_um(),
-                descending: opts.descending,
-            },
-            alignment: AlignSummary {
-                mode: opts.align.mode,
-                model: opts.align.model,
-                reference_requested: opts.align.reference,
-                crop_requested: opts.crop,
-                reference: alignment.as_ref().map(|a| a.reference),
-                estimated: alignment.is_some(),
-                quick_pair_shift_px: quick_shift,
-                warped,
-                max_corner_shift_px: alignment.as_ref().map(|a| a.max_corner_shift_px),
-                failed_planes: alignment
-                    .iter()
-                    .flat_map(|a| a.planes.iter().filter(|p| p.failure.is_some()))
-                    .map(|p| p.plane)
-                    .collect(),
-                crop,
-            },
-            timings: Timings {
-                align_s: align_time.as_secs_f64(),
-                setup_s: setup.as_secs_f64(),
-                decode_s: decode.as_secs_f64(),
-                compute_s: compute.as_secs_f64(),
-                encode_s,
-                total_s: start.elapsed().as_secs_f64(),
-            },
-            inputs: source
-                .inputs()
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect(),
-            plane_files,
-            skipped: skipped_files(&source),
-            series: source
-                .discoveries()
-                .iter()
-                .filter_map(|d| d.pattern())
-                .collect(),
-            outputs: staged
-                .iter()
-                .map(|s| file_name(s.path()))
-                .chain([SUMMARY_JSON.to_string()])
-                .collect(),
-        };
-        staged.push(stage_json(&out.join(SUMMARY_JSON), &summary)?);
-        let files = io::commit_staged(staged, pipeline.sync)?;
-        Ok::<_, Error>((summary, files))
-    })();
-    match written {
-        Ok((summary, files)) => Ok(Stacked {
-            result,
-            summary,
-            files,
-            engine: (stacker, source),
-        }),
-        Err(e) => {
-            if created {
-                let _ = fs::remove_dir(out);
-            }
-            Err(e.into())
-        }
-    }
+        Err(e) => return Err(e.into()),
+    };
+    Ok(Stacked {
+        result,
+        summary,
+        files,
+        engine: (stacker, source),
+    })
 }
 
 /// The images of folder inputs that discovery left out.
@@ -829,44 +725,4 @@ fn announce(source: &FrameSource, labels: &[String]) {
             say!("{} planes: {} … {}", labels.len(), name(first), name(last))
         }
     }
-}
-
-fn file_name(p: &Path) -> String {
-    p.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
-}
-
-/// Writes the five image outputs under temporary names, in parallel unless
-/// `serial`.
-fn stage_outputs(out: &Path, r: &StackResult, serial: bool) -> allfocus::Result<Vec<Staged>> {
-    let (w, h) = (r.width, r.height);
-    let height_map = FrameView::new(w, h, PixelSlice::Gray8(&r.height_map))?;
-    let index = FrameView::new(w, h, PixelSlice::Gray16(&r.index))?;
-    type Job<'a> = Box<dyn Fn() -> allfocus::Result<Staged> + Sync + 'a>;
-    let jobs: Vec<Job> = vec![
-        Box::new(|| {
-            if r.aif.format() == PixelFormat::Gray16 {
-                io::stage_tiff(out.join(AIF_TIF), &r.aif)
-            } else {
-                io::stage_png(out.join(AIF_PNG), &r.aif)
-            }
-        }),
-        Box::new(move || io::stage_png(out.join(HEIGHT_PNG), height_map)),
-        Box::new(move || io::stage_png(out.join(INDEX_PNG), index)),
-        Box::new(|| io::stage_tiff_f32(out.join(DEPTH_TIF), w, h, &r.depth_um)),
-        Box::new(|| io::stage_tiff_f32(out.join(CONFIDENCE_TIF), w, h, &r.confidence)),
-    ];
-    if serial {
-        jobs.iter().map(|job| job()).collect()
-    } else {
-        jobs.par_iter().map(|job| job()).collect()
-    }
-}
-
-fn stage_json(path: &Path, value: &impl Serialize) -> allfocus::Result<Staged> {
-    let mut bytes = serde_json::to_vec_pretty(value)
-        .map_err(|e| Error::InvalidParameter(format!("summary: {e}")))?;
-    bytes.push(b'\n');
-    io::stage_bytes(path, &bytes)
 }

@@ -10,7 +10,7 @@ use allfocus::io::{is_image_path, natural_cmp};
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
-use crate::cli::stack::SUMMARY_JSON;
+use allfocus::output::SUMMARY_JSON;
 
 /// One stack of a batch.
 #[derive(Debug, Clone)]

@@ -7,8 +7,9 @@ use allfocus::io::{tmp_path, FrameSource};
 use serde_json::Value;
 
 use super::discover::StackSpec;
-use crate::cli::stack::{
-    StackOptions, AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
+use crate::cli::stack::StackOptions;
+use allfocus::output::{
+    AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
 };
 
 /// What an earlier run recorded of a stack that is up to date.
