@@ -12,43 +12,28 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use allfocus::frame::Frame;
-use allfocus::locate::ltpm::{self, LtpmParams, LtpmReport};
+use allfocus::locate::ltpm::{self, LtpmParams};
 use allfocus::locate::silhouette::{self, SilhouetteParams};
 use allfocus::locate::spheres::{self, SphereParams};
 use allfocus::locate::template::{self, TemplateParams, TipTemplate};
-use allfocus::locate::{overlay, Geometry, Layout, SphereFound, Tip};
+use allfocus::locate::{overlay, Geometry, Tip};
 use allfocus::{Backend, FocusParams, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
 
 use allfocus::output::{AIF_PNG, AIF_TIF, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
 
 use super::stack::simulated_stack;
 
-pub const LOCATE_JSON: &str = "locate.json";
-pub const OVERLAY_PNG: &str = "overlay.png";
-
-/// `--method`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum MethodArg {
-    /// Paper A §IV.A: silhouettes of the AIF, z by partial-image IQM.
-    Silhouette,
-    /// Paper A §V.A: NCC template per focal image, z by partial-image IQM.
-    Template,
-    /// Paper B §3.1: Line-Type Pattern Matching, z from HEIGHT.
-    Ltpm,
-}
-
-/// `--layout`: how the glass enters the image.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LayoutArg {
-    /// Paper A: needles from the right, tips at their left end.
-    Horizontal,
-    /// Paper B: fingers from the bottom, tips up.
-    Vertical,
-}
+/// `locate.json`'s schema lives in the library, with the output file names.
+pub use allfocus::locate::report::{
+    FingerEntry, LocateReport, LocateTimings, LOCATE_JSON, OVERLAY_PNG,
+};
+/// `--layout`: how the glass enters the image, the library's
+/// [`allfocus::locate::Layout`] itself.
+pub use allfocus::locate::Layout as LayoutArg;
+/// `--method`: the library's [`allfocus::locate::Method`] itself
+/// (`clap::ValueEnum` behind the `cli` feature).
+pub use allfocus::locate::Method as MethodArg;
 
 #[derive(Debug, clap::Args)]
 pub struct LocateArgs {
@@ -87,57 +72,6 @@ pub struct LocateArgs {
     pub json: bool,
     #[arg(long, short, value_name = "DIR")]
     pub out: PathBuf,
-}
-
-/// The content of `locate.json`.
-#[derive(Debug, Serialize)]
-pub struct LocateReport {
-    pub method: MethodArg,
-    pub layout: LayoutArg,
-    pub width: u32,
-    pub height: u32,
-    pub um_per_px: f64,
-    pub swing_um: f64,
-    pub planes: usize,
-    /// Tips with `truth.json`'s fields (`name`, `tip_um`, `inclination_deg`)
-    /// and the method's evidence (LTPM: lines, pattern, matched table).
-    pub fingers: Vec<FingerEntry>,
-    pub pipette: Option<FingerEntry>,
-    pub spheres: Vec<SphereFound>,
-    /// Why something asked for was not found, by kind.
-    pub not_found: std::collections::BTreeMap<String, String>,
-    pub timings_ms: Timings,
-}
-
-#[derive(Debug, Serialize)]
-pub struct FingerEntry {
-    #[serde(flatten)]
-    pub tip: Tip,
-    /// LTPM: the finger's line types left to right, e.g. `"0101"`.
-    pub pattern: Option<String>,
-    /// LTPM: the line Table 2 says was missed (1–4), null for Table 1.
-    pub missed_line: Option<u8>,
-    pub lines: Vec<ltpm::FingerLine>,
-    pub fit_rms_um: Option<f64>,
-}
-
-impl FingerEntry {
-    fn plain(tip: Tip) -> Self {
-        FingerEntry {
-            tip,
-            pattern: None,
-            missed_line: None,
-            lines: Vec::new(),
-            fit_rms_um: None,
-        }
-    }
-}
-
-#[derive(Debug, Serialize, Default)]
-pub struct Timings {
-    pub stack: f64,
-    pub fingers: f64,
-    pub spheres: f64,
 }
 
 /// A sweep ready to locate in: its stack result and, unless it came from a
@@ -256,20 +190,6 @@ fn load_sweep(args: &LocateArgs) -> Result<Sweep> {
     })
 }
 
-fn ltpm_entries(report: LtpmReport) -> Vec<FingerEntry> {
-    report
-        .fingers
-        .into_iter()
-        .map(|f| FingerEntry {
-            tip: f.tip,
-            pattern: Some(f.pattern),
-            missed_line: f.matched.missed,
-            lines: f.lines,
-            fit_rms_um: Some(f.fit_rms_um),
-        })
-        .collect()
-}
-
 pub fn run(args: LocateArgs) -> Result<()> {
     let (mut want_fingers, want_pipette, mut want_spheres) =
         (args.fingers, args.pipette, args.spheres);
@@ -312,9 +232,9 @@ pub fn run(args: LocateArgs) -> Result<()> {
         pipette: None,
         spheres: Vec::new(),
         not_found: Default::default(),
-        timings_ms: Timings {
+        timings_ms: LocateTimings {
             stack: sweep.stack_ms,
-            ..Timings::default()
+            ..LocateTimings::default()
         },
     };
     let mut lines = Vec::new();
@@ -323,17 +243,14 @@ pub fn run(args: LocateArgs) -> Result<()> {
         let found = match method {
             MethodArg::Ltpm => ltpm::analyse(result, &geom, &LtpmParams::default()).map(|r| {
                 lines.extend(r.lines.iter().copied());
-                ltpm_entries(r)
+                FingerEntry::from_ltpm(r)
             }),
             MethodArg::Silhouette | MethodArg::Template => {
                 let frames = sweep.frames.as_deref().context(
                     "the silhouette and template methods need the focal images, not a stack result folder",
                 )?;
                 let params = SilhouetteParams {
-                    layout: match layout {
-                        LayoutArg::Horizontal => Layout::Horizontal,
-                        LayoutArg::Vertical => Layout::Vertical,
-                    },
+                    layout,
                     ..SilhouetteParams::default()
                 };
                 let tips = silhouette::locate_needles(&result.aif, frames, &geom, &params);
@@ -380,7 +297,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         match ltpm::analyse(result, &geom, &params) {
             Ok(r) => {
                 lines.extend(r.lines.iter().copied());
-                report.pipette = ltpm_entries(r).into_iter().next();
+                report.pipette = FingerEntry::from_ltpm(r).into_iter().next();
             }
             Err(e) => {
                 report.not_found.insert("pipette".into(), e.to_string());
@@ -414,18 +331,18 @@ pub fn run(args: LocateArgs) -> Result<()> {
     if args.um_per_px.is_none() && sweep.scene.is_none() {
         eprintln!("warning: no --um-per-px given: positions in µm assume 1 µm per pixel");
     }
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let json = serde_json::to_vec_pretty(&report).context("cannot encode locate.json")?;
     let (w, h) = img.dimensions();
     let frame = Frame::rgb8(w, h, img.into_raw())?;
-    allfocus::io::commit_staged(
-        vec![
-            allfocus::io::stage_bytes(args.out.join(LOCATE_JSON), &json)?,
-            allfocus::io::stage_png(args.out.join(OVERLAY_PNG), &frame)?,
-        ],
-        true,
-    )?;
+    match report.write(&args.out, &frame) {
+        Ok(_) => {}
+        // The one error on `out` itself: it could not be created.
+        Err(allfocus::Error::Io { path, source }) if path == args.out => {
+            return Err(
+                anyhow::Error::new(source).context(format!("cannot create {}", args.out.display()))
+            )
+        }
+        Err(e) => return Err(e.into()),
+    }
     for f in report.fingers.iter().chain(&report.pipette) {
         let t = &f.tip;
         say!(
@@ -456,6 +373,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         say!("{what:>8}: {why}");
     }
     if args.json {
+        let json = report.to_json_pretty()?;
         say!("{}", String::from_utf8_lossy(&json));
     }
     say!(

@@ -65,16 +65,30 @@ impl Geometry {
     }
 }
 
-/// Which localisation method produced a result.
+/// Which localisation method produced a result (also `allfocus locate
+/// --method`, through `clap::ValueEnum` behind the `cli` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Paper A §III.D: silhouettes of the AIF image, z from the partial-image
     /// IQM across the stack.
+    #[cfg_attr(
+        feature = "cli",
+        value(help = "Paper A §IV.A: silhouettes of the AIF, z by partial-image IQM")
+    )]
     Silhouette,
     /// Paper A §V.A: NCC template per focal image, then the partial IQM.
+    #[cfg_attr(
+        feature = "cli",
+        value(help = "Paper A §V.A: NCC template per focal image, z by partial-image IQM")
+    )]
     Template,
     /// Paper B §3.1: Line-Type Pattern Matching on the AIF, z from HEIGHT.
+    #[cfg_attr(
+        feature = "cli",
+        value(help = "Paper B §3.1: Line-Type Pattern Matching, z from HEIGHT")
+    )]
     #[default]
     Ltpm,
 }
@@ -91,15 +105,25 @@ pub enum ZSource {
 }
 
 /// How the glass enters the image (docs/design.md, "Scene geometry and
-/// coordinates").
+/// coordinates"; also `allfocus locate --layout`, through `clap::ValueEnum`
+/// behind the `cli` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Layout {
     /// Paper A: needles from the right, tips at the left end of each
     /// silhouette; `upper` and `lower` by z.
+    #[cfg_attr(
+        feature = "cli",
+        value(help = "Paper A: needles from the right, tips at their left end")
+    )]
     #[default]
     Horizontal,
     /// Paper B: fingers from the bottom, tips up; `left` and `right` by x.
+    #[cfg_attr(
+        feature = "cli",
+        value(help = "Paper B: fingers from the bottom, tips up")
+    )]
     Vertical,
 }
 
@@ -145,6 +169,7 @@ pub(crate) fn not_found(what: impl Into<String>) -> Error {
 pub mod ltpm;
 pub mod overlay;
 pub mod refine;
+pub mod report;
 pub mod silhouette;
 pub mod spheres;
 pub mod template;

@@ -1,0 +1,125 @@
+//! The outputs of `allfocus locate`: `locate.json` ([`LocateReport`]) and
+//! `overlay.png` (the AIF with the lines, tips and circles found, drawn by
+//! [`super::overlay`]).
+//!
+//! `locate.json` carries the tips and spheres in the field names and
+//! coordinates of the simulator's `truth.json` (see the [module](super)), the
+//! method's evidence (LTPM: lines, pattern, matched table), why anything
+//! asked for was not found, and the time each part took.
+//! [`LocateReport::write`] writes both files under temporary names and
+//! renames them into place together.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::ltpm::{self, LtpmReport};
+use super::{Layout, Method, SphereFound, Tip};
+use crate::error::{Error, Result};
+use crate::frame::Frame;
+use crate::io;
+
+/// The report's file name.
+pub const LOCATE_JSON: &str = "locate.json";
+/// The overlay's file name.
+pub const OVERLAY_PNG: &str = "overlay.png";
+
+/// The content of `locate.json`.
+#[derive(Debug, Serialize)]
+pub struct LocateReport {
+    /// The tip method: `silhouette`, `template` or `ltpm`.
+    pub method: Method,
+    /// How the glass enters the image: `horizontal` or `vertical`.
+    pub layout: Layout,
+    pub width: u32,
+    pub height: u32,
+    pub um_per_px: f64,
+    pub swing_um: f64,
+    pub planes: usize,
+    /// Tips with `truth.json`'s fields (`name`, `tip_um`, `inclination_deg`)
+    /// and the method's evidence (LTPM: lines, pattern, matched table).
+    pub fingers: Vec<FingerEntry>,
+    pub pipette: Option<FingerEntry>,
+    pub spheres: Vec<SphereFound>,
+    /// Why something asked for was not found, by kind.
+    pub not_found: BTreeMap<String, String>,
+    pub timings_ms: LocateTimings,
+}
+
+/// One tip of `locate.json`: the tip and, from LTPM, its evidence.
+#[derive(Debug, Serialize)]
+pub struct FingerEntry {
+    #[serde(flatten)]
+    pub tip: Tip,
+    /// LTPM: the finger's line types left to right, e.g. `"0101"`.
+    pub pattern: Option<String>,
+    /// LTPM: the line Table 2 says was missed (1–4), null for Table 1.
+    pub missed_line: Option<u8>,
+    pub lines: Vec<ltpm::FingerLine>,
+    pub fit_rms_um: Option<f64>,
+}
+
+impl FingerEntry {
+    /// A tip without evidence (the silhouette and template methods).
+    pub fn plain(tip: Tip) -> Self {
+        FingerEntry {
+            tip,
+            pattern: None,
+            missed_line: None,
+            lines: Vec::new(),
+            fit_rms_um: None,
+        }
+    }
+
+    /// The fingers (or the pipette) LTPM found, with their evidence.
+    pub fn from_ltpm(report: LtpmReport) -> Vec<Self> {
+        report
+            .fingers
+            .into_iter()
+            .map(|f| FingerEntry {
+                tip: f.tip,
+                pattern: Some(f.pattern),
+                missed_line: f.matched.missed,
+                lines: f.lines,
+                fit_rms_um: Some(f.fit_rms_um),
+            })
+            .collect()
+    }
+}
+
+/// `locate.json`'s `timings_ms`, in milliseconds.
+#[derive(Debug, Serialize, Default)]
+pub struct LocateTimings {
+    /// Stacking the sweep (0 for a `stack` result folder).
+    pub stack: f64,
+    /// Locating the fingers and the pipette.
+    pub fingers: f64,
+    /// Locating the spheres.
+    pub spheres: f64,
+}
+
+impl LocateReport {
+    /// `locate.json`'s bytes: pretty-printed JSON, without a final newline.
+    pub fn to_json_pretty(&self) -> Result<Vec<u8>> {
+        serde_json::to_vec_pretty(self)
+            .map_err(|e| Error::InvalidParameter(format!("cannot encode {LOCATE_JSON}: {e}")))
+    }
+
+    /// Writes `locate.json` and `overlay` (as `overlay.png`) into the
+    /// directory `out`, created if missing: both are staged under temporary
+    /// names, synced and renamed into place together. Returns their paths.
+    /// A failure to create `out` is an [`Error::Io`] on `out` itself.
+    pub fn write(&self, out: &Path, overlay: &Frame) -> Result<Vec<PathBuf>> {
+        fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+        let json = self.to_json_pretty()?;
+        io::commit_staged(
+            vec![
+                io::stage_bytes(out.join(LOCATE_JSON), &json)?,
+                io::stage_png(out.join(OVERLAY_PNG), overlay)?,
+            ],
+            true,
+        )
+    }
+}
