@@ -9,8 +9,8 @@ use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResul
 use anyhow::Result;
 use serde::Serialize;
 
-use super::demo::Scene;
 use super::stack::format_name;
+use allfocus::sim::DemoScene;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum BenchBackend {
@@ -106,7 +106,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             area_radius: args.area_radius,
         });
     config.validate()?;
-    let scene = Scene::new(args.size, args.size, args.planes, config.swing_um, 1);
+    let scene = DemoScene::new(args.size, args.size, args.planes, config.swing_um, 1);
     // At most 30 distinct frames, reused round the sweep, so that the bench's
     // own memory does not grow with N (the stacker's does not either).
     let distinct: Vec<usize> = (0..args.planes)

@@ -12,7 +12,6 @@ macro_rules! say {
 pub mod align;
 pub mod batch;
 pub mod bench;
-pub mod demo;
 pub mod demo_cmd;
 pub mod eval;
 pub mod info;

@@ -37,6 +37,7 @@
 //! focus and no noise, at the middle of the sweep.
 
 pub mod camera;
+pub mod demo_scene;
 pub mod layers;
 pub mod optics;
 pub mod rng;
@@ -50,6 +51,7 @@ use std::str::FromStr;
 use rayon::prelude::*;
 
 pub use camera::Camera;
+pub use demo_scene::DemoScene;
 pub use optics::Optics;
 pub use sweep::{Direction, Motion};
 pub use truth::{GlassTruth, SphereTruth, SurfaceTruth, Truth};

@@ -1,16 +1,18 @@
-//! The synthetic scene of `allfocus demo` (and the frames of `allfocus bench`):
-//! a textured surface, tilted and with a dome on it, seen through an
-//! objective whose blur grows with the distance of each point from the focal
-//! plane, plus seeded camera noise. A stand-in for `allfocus::sim`: everything
-//! the CLI needs from it is [`Scene::new`], [`Scene::render`] and
-//! [`Scene::truth_um`], so swapping in the simulator touches only this file.
+//! The synthetic scene of `allfocus bench` ([`DemoScene`]): a textured
+//! surface, tilted and with a dome on it, seen through an objective whose
+//! blur grows with the distance of each point from the focal plane, plus
+//! seeded camera noise. Much cheaper to render than the simulator's scenes
+//! ([`super::render`]), and without their ground truth: frames for timing
+//! the stacker, not for measuring its accuracy. Rendering is parallel on the
+//! rayon pool and deterministic for a seed.
 //!
 //! The blur is rendered cheaply: the texture is blurred once at a ladder of
 //! Gaussian widths, and each pixel of each plane blends the two rungs around
 //! its own blur width. Blur grows monotonically with |z − z_k|, which is all
 //! a focus measure needs to find the surface.
 
-use allfocus::{Frame, PixelFormat};
+use crate::error::Result;
+use crate::frame::{Frame, PixelFormat};
 use rayon::prelude::*;
 
 /// Rungs of the blur ladder.
@@ -24,7 +26,7 @@ const DARK: [f32; 3] = [28.0, 52.0, 30.0];
 const BRIGHT: [f32; 3] = [236.0, 196.0, 112.0];
 
 /// A rendered focal sweep: N planes over SWING µm, plane k at z = k·SWING/N.
-pub struct Scene {
+pub struct DemoScene {
     pub width: u32,
     pub height: u32,
     pub planes: usize,
@@ -43,7 +45,7 @@ fn level_sigma(l: usize) -> f32 {
     MAX_SIGMA * (l as f32 / (LEVELS - 1) as f32).powi(2)
 }
 
-impl Scene {
+impl DemoScene {
     /// A W×H scene swept over `planes` planes and `swing_um` µm.
     pub fn new(width: u32, height: u32, planes: usize, swing_um: f32, seed: u64) -> Self {
         let (w, h) = (width as usize, height as usize);
@@ -52,7 +54,7 @@ impl Scene {
             .into_par_iter()
             .map(|l| gaussian_blur(&texture, w, h, level_sigma(l)))
             .collect();
-        Scene {
+        DemoScene {
             width,
             height,
             planes,
@@ -66,7 +68,7 @@ impl Scene {
     }
 
     /// The frame taken at focal plane `k`.
-    pub fn render(&self, k: usize, format: PixelFormat) -> allfocus::Result<Frame> {
+    pub fn render(&self, k: usize, format: PixelFormat) -> Result<Frame> {
         let z = k as f32 * self.swing_um / self.planes as f32;
         let n = self.truth_um.len();
         let value = |i: usize| {
