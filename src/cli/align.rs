@@ -83,9 +83,10 @@ pub fn run(args: AlignArgs) -> Result<()> {
             }
         })
         .collect::<allfocus::Result<Vec<_>>>()?;
-    let mut json = serde_json::to_vec_pretty(&a)?;
-    json.push(b'\n');
-    staged.push(io::stage_bytes(args.out.join("align.json"), &json)?);
+    staged.push(allfocus::output::stage_json(
+        &args.out.join(allfocus::output::ALIGN_JSON),
+        &a,
+    )?);
     let files = io::commit_staged(staged, false)?;
     for p in a.planes.iter().filter(|p| p.failure.is_some()) {
         eprintln!(

@@ -101,7 +101,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     }
     let (ow, oh) = img.dimensions();
     io::write_png(
-        out.join("overlay.png"),
+        out.join(allfocus::locate::report::OVERLAY_PNG),
         &Frame::rgb8(ow, oh, img.into_raw())?,
     )?;
 

@@ -5,6 +5,9 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use allfocus::eval::{evaluate, psnr, ssim, EvalReport};
+use allfocus::output::{
+    AIF_PNG, AIF_TIF, ALIGN_JSON, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
+};
 use allfocus::sim::Truth;
 use allfocus::{io, Frame, Pixels, StackResult};
 use anyhow::{bail, Context, Result};
@@ -28,7 +31,7 @@ pub struct EvalArgs {
 /// Reads what `allfocus stack` wrote back into a [`StackResult`] (the peak
 /// focus values are not written, so `peak` stays empty).
 pub fn load_result(dir: &Path) -> Result<StackResult> {
-    let summary_path = dir.join("summary.json");
+    let summary_path = dir.join(SUMMARY_JSON);
     let text = fs::read_to_string(&summary_path)
         .with_context(|| format!("cannot read {}", summary_path.display()))?;
     let summary: serde_json::Value = serde_json::from_str(&text)
@@ -47,17 +50,17 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
         .as_f64()
         .with_context(|| format!("{} lacks parameters.swing_um", summary_path.display()))?
         as f32;
-    let aif_path = [dir.join("aif.png"), dir.join("aif.tif")]
+    let aif_path = [dir.join(AIF_PNG), dir.join(AIF_TIF)]
         .into_iter()
         .find(|p| p.exists())
         .with_context(|| format!("no aif.png or aif.tif in {}", dir.display()))?;
     let aif = io::read_image(&aif_path)?;
-    let index = match io::read_image(dir.join("index.png"))?.into_pixels() {
+    let index = match io::read_image(dir.join(INDEX_PNG))?.into_pixels() {
         Pixels::Gray16(v) => v,
         Pixels::Gray8(v) => v.into_iter().map(u16::from).collect(),
         Pixels::Rgb8(_) => bail!("index.png must be a grey image"),
     };
-    let height_map = match io::read_image(dir.join("height.png"))?.into_pixels() {
+    let height_map = match io::read_image(dir.join(HEIGHT_PNG))?.into_pixels() {
         Pixels::Gray8(v) => v,
         _ => bail!("height.png must be an 8-bit grey image"),
     };
@@ -78,8 +81,8 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
         index,
         height_map,
         peak: Vec::new(),
-        depth_um: f32_map("depth.tif")?,
-        confidence: f32_map("confidence.tif")?,
+        depth_um: f32_map(DEPTH_TIF)?,
+        confidence: f32_map(CONFIDENCE_TIF)?,
     };
     Ok(result)
 }
@@ -137,7 +140,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
 /// (`simulate --breathing/--drift/--rotation`) and the result has an
 /// `align.json`.
 fn score_alignment(truth: &Truth, dir: &Path) -> Result<Option<allfocus::align::AlignScore>> {
-    let path = dir.join("align.json");
+    let path = dir.join(ALIGN_JSON);
     if truth.transforms.is_empty() || !path.is_file() {
         return Ok(None);
     }
