@@ -288,3 +288,105 @@ fn file_name(p: &Path) -> String {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stack::{Backend, StackConfig, Stacker};
+    use crate::Frame;
+
+    fn result() -> StackResult {
+        let config = StackConfig::new(8, 6, PixelFormat::Gray8, 2);
+        let mut s = Stacker::new(config, Backend::Cpu).unwrap();
+        for k in 0..2 {
+            let px = (0..48).map(|i| ((i * 37 + k * 11) % 251) as u8).collect();
+            s.push(&Frame::gray8(8, 6, px).unwrap(), k).unwrap();
+        }
+        s.finish().unwrap()
+    }
+
+    fn summary(r: &StackResult) -> Summary {
+        Summary {
+            width: r.width,
+            height: r.height,
+            planes: 2,
+            format: r.aif.format(),
+            backend: "cpu",
+            adapter: None,
+            backend_reason: String::new(),
+            parameters: Parameters {
+                measure: FocusMeasure::default(),
+                dispersion_radius: 1,
+                area_radius: 7,
+                swing_um: 2.0,
+                plane_um: 1.0,
+                descending: false,
+            },
+            alignment: AlignSummary {
+                mode: AlignMode::None,
+                model: AlignModel::default(),
+                reference_requested: None,
+                crop_requested: false,
+                reference: None,
+                estimated: false,
+                quick_pair_shift_px: None,
+                warped: false,
+                max_corner_shift_px: None,
+                failed_planes: Vec::new(),
+                crop: None,
+            },
+            timings: Timings {
+                align_s: 0.0,
+                setup_s: 0.0,
+                decode_s: 0.0,
+                compute_s: 0.0,
+                encode_s: 0.0,
+                total_s: 1.0,
+            },
+            inputs: Vec::new(),
+            plane_files: Vec::new(),
+            skipped: Vec::new(),
+            series: Vec::new(),
+            outputs: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn write_stack_lists_what_it_wrote_and_creates_the_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("new");
+        let r = result();
+        let (s, files) = write_stack(&out, &r, None, summary(&r), WriteOptions::default()).unwrap();
+        let names = [
+            AIF_PNG,
+            HEIGHT_PNG,
+            INDEX_PNG,
+            DEPTH_TIF,
+            CONFIDENCE_TIF,
+            SUMMARY_JSON,
+        ];
+        assert_eq!(s.outputs, names);
+        assert_eq!(files, names.map(|n| out.join(n)));
+        assert!(s.timings.total_s >= 1.0 + s.timings.encode_s - 1e-9);
+        let v: serde_json::Value =
+            serde_json::from_slice(&fs::read(out.join(SUMMARY_JSON)).unwrap()).unwrap();
+        assert_eq!(v["outputs"][5], SUMMARY_JSON);
+        assert_eq!(fs::read_dir(&out).unwrap().count(), names.len());
+    }
+
+    #[test]
+    fn a_failed_write_leaves_no_output_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        // A directory where an output goes: its rename fails.
+        fs::create_dir(dir.path().join(SUMMARY_JSON)).unwrap();
+        fs::write(dir.path().join(SUMMARY_JSON).join("x"), b"x").unwrap();
+        let r = result();
+        let e = write_stack(dir.path(), &r, None, summary(&r), WriteOptions::default());
+        assert!(e.is_err());
+        let left: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left, [SUMMARY_JSON]);
+    }
+}
