@@ -249,6 +249,8 @@ mod tests {
             peak: vec![0; n],
             depth_um: vec![0.0; n],
             confidence: vec![0.0; n],
+            depth_regularized_um: Vec::new(),
+            trusted: Vec::new(),
         }
     }
 

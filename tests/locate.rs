@@ -210,6 +210,8 @@ fn fake_result(img: Vec<u8>, height: Vec<u8>, w: u32, swing: f32) -> StackResult
         height_map: height,
         peak: vec![0; n],
         confidence: vec![0.0; n],
+        depth_regularized_um: Vec::new(),
+        trusted: Vec::new(),
     }
 }
 

@@ -608,6 +608,9 @@ pub fn crop_result(r: &StackResult, rect: [u32; 4]) -> Result<StackResult> {
         )));
     }
     fn cut<T: Copy>(v: &[T], w: u32, rect: [u32; 4], channels: usize) -> Vec<T> {
+        if v.is_empty() {
+            return Vec::new();
+        }
         let [x0, y0, cw, ch] = rect.map(|v| v as usize);
         let w = w as usize;
         (y0..y0 + ch)
@@ -632,6 +635,8 @@ pub fn crop_result(r: &StackResult, rect: [u32; 4]) -> Result<StackResult> {
         peak: cut(&r.peak, r.width, rect, 1),
         depth_um: cut(&r.depth_um, r.width, rect, 1),
         confidence: cut(&r.confidence, r.width, rect, 1),
+        depth_regularized_um: cut(&r.depth_regularized_um, r.width, rect, 1),
+        trusted: cut(&r.trusted, r.width, rect, 1),
         ..*r
     })
 }

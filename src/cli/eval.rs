@@ -83,6 +83,8 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
         peak: Vec::new(),
         depth_um: f32_map(DEPTH_TIF)?,
         confidence: f32_map(CONFIDENCE_TIF)?,
+        depth_regularized_um: Vec::new(),
+        trusted: Vec::new(),
     };
     Ok(result)
 }

@@ -128,6 +128,8 @@ fn load_result_folder(dir: &Path, args: &LocateArgs) -> Result<Sweep> {
             peak: vec![0; n],
             depth_um,
             confidence: vec![0.0; n],
+            depth_regularized_um: Vec::new(),
+            trusted: Vec::new(),
         },
         frames: None,
         geom: Geometry {

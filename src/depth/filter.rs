@@ -272,6 +272,8 @@ mod tests {
             peak: vec![0; n],
             depth_um,
             confidence,
+            depth_regularized_um: Vec::new(),
+            trusted: Vec::new(),
         }
     }
 

@@ -384,6 +384,8 @@ impl Plan {
             peak,
             depth_um,
             confidence,
+            depth_regularized_um: Vec::new(),
+            trusted: Vec::new(),
         })
     }
 }

@@ -185,6 +185,8 @@ impl SweepEngine for CpuStacker {
             peak: Vec::new(),
             depth_um: Vec::new(),
             confidence: Vec::new(),
+            depth_regularized_um: Vec::new(),
+            trusted: Vec::new(),
         };
         self.finish_into(planes_pushed, &mut out)?;
         Ok(out)

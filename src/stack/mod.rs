@@ -324,6 +324,35 @@ pub struct StackResult {
     pub depth_um: Vec<f32>,
     /// Confidence in [0, 1), see [`finalize_pixel`].
     pub confidence: Vec<f32>,
+    /// The regularised depth, µm above plane 0 (src/depth/mod.rs): empty
+    /// until [`StackResult::regularize_depth`] runs; `depth_um` stays the
+    /// paper's per-pixel depth.
+    pub depth_regularized_um: Vec<f32>,
+    /// Pixels whose depth is trusted (`mask.png`): empty until
+    /// [`StackResult::regularize_depth`] runs.
+    pub trusted: Vec<bool>,
+}
+
+impl StackResult {
+    /// Regularises the depth (src/depth/mod.rs) into
+    /// [`depth_regularized_um`](Self::depth_regularized_um) and
+    /// [`trusted`](Self::trusted).
+    pub fn regularize_depth(&mut self, params: &crate::depth::DepthFilterParams) -> Result<()> {
+        let r = crate::depth::regularize(self, params)?;
+        self.depth_regularized_um = r.depth_um;
+        self.trusted = r.mask;
+        Ok(())
+    }
+
+    /// The best depth there is: the regularised one when it was made, else
+    /// the paper's.
+    pub fn best_depth_um(&self) -> &[f32] {
+        if self.depth_regularized_um.is_empty() {
+            &self.depth_um
+        } else {
+            &self.depth_regularized_um
+        }
+    }
 }
 
 /// Which backend to run on (also the CLI's `--backend`, through
@@ -530,6 +559,9 @@ impl Stacker {
             return Err(Error::EmptyStack);
         }
         self.engine.finish_into(self.pushed_count as u32, out)?;
+        // What an earlier sweep's regularisation left is not this sweep's.
+        out.depth_regularized_um.clear();
+        out.trusted.clear();
         self.reset_sweep();
         Ok(())
     }

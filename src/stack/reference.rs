@@ -119,5 +119,7 @@ pub fn stack_reference(config: &StackConfig, frames: &[FrameView<'_>]) -> Result
         peak,
         depth_um,
         confidence,
+        depth_regularized_um: Vec::new(),
+        trusted: Vec::new(),
     })
 }
