@@ -1,8 +1,9 @@
 // Definitions every shader shares, prepended to each at load
 // (`gpu::shader::source` in src/gpu/shader.rs), after the sweep's
 // specialisation constants. The structs mirror the Rust `Pod` types
-// (`SweepParams` in src/stack/mod.rs, `BandParams`, `PushParams` and
-// `BatchParams` in src/gpu/layout.rs) field for field, and the constants
+// (`SweepParams` in src/stack/mod.rs, `WarpParams` in src/align/warp.rs,
+// `BandParams`, `PushParams`, `BatchParams` and `WarpBand` in
+// src/gpu/layout.rs) field for field, and the constants
 // their Rust namesakes in src/gpu/layout.rs and src/focus.rs: the unit tests
 // of src/gpu/shader.rs check both (offsets and sizes through naga's layouter).
 
@@ -42,6 +43,22 @@ struct BatchParams {
     _pad1: u32,
     _pad2: u32,
     frames: array<PushParams, BATCH>,
+}
+
+// The warp's output and frame sizes (`warp.wgsl`).
+struct WarpParams {
+    width: u32,
+    height: u32,
+    src_width: u32,
+    src_height: u32,
+}
+
+// The output rows one warp dispatch writes, and the format (`warp.wgsl`).
+struct WarpBand {
+    y0: u32,
+    rows: u32,
+    row_words: u32,
+    format: u32,
 }
 
 const BATCH: u32 = 16u;

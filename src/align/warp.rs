@@ -16,11 +16,16 @@
 //! samples). Coordinates outside the frame are clamped to its border (the
 //! border pixels repeat); [`Tables::covered`] tells which output pixels the
 //! frame covers.
+//!
+//! The GPU runs the same arithmetic in `shaders/warp.wgsl` on these very
+//! tables (uploaded as they are, [`crate::gpu::layout::warp_coords`]), so
+//! its pixels equal these bit for bit; its CPU twin is
+//! `src/gpu/twin/warp.rs` (docs/design.md, "Where new code goes").
 
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::frame::{Frame, Pixels};
+use crate::frame::{Frame, FrameView, PixelSlice, Pixels};
 
 use super::Transform;
 
@@ -89,6 +94,26 @@ impl Tables {
         })
     }
 
+    /// Whether the tables are as long as their output's sides (the fields
+    /// are public: tables made other than by [`Tables::new`]).
+    pub fn check(&self) -> Result<()> {
+        let (w, h) = (self.params.width as usize, self.params.height as usize);
+        if self.col_u.len() != w
+            || self.col_v.len() != w
+            || self.row_u.len() != h
+            || self.row_v.len() != h
+        {
+            return Err(Error::InvalidParameter(format!(
+                "warp tables of {}, {} columns and {}, {} rows for a {w}x{h} output",
+                self.col_u.len(),
+                self.col_v.len(),
+                self.row_u.len(),
+                self.row_v.len()
+            )));
+        }
+        Ok(())
+    }
+
     /// The fixed-point source coordinate of output pixel (x, y).
     #[inline]
     pub fn coord(&self, x: usize, y: usize) -> (i32, i32) {
@@ -155,7 +180,13 @@ pub fn blend(v: [u32; 4], w: [u32; 4]) -> u32 {
 
 /// `frame` resampled by `tables` (see the module doc) into `out`, which
 /// takes the output size and the frame's format.
-pub fn warp_into(frame: &Frame, tables: &Tables, out: &mut Frame) -> Result<()> {
+pub fn warp_into<'a>(
+    frame: impl Into<FrameView<'a>>,
+    tables: &Tables,
+    out: &mut Frame,
+) -> Result<()> {
+    let frame = frame.into();
+    tables.check()?;
     let p = tables.params;
     if (frame.width(), frame.height()) != (p.src_width, p.src_height) {
         return Err(Error::SizeMismatch {
@@ -170,9 +201,9 @@ pub fn warp_into(frame: &Frame, tables: &Tables, out: &mut Frame) -> Result<()> 
     }
     let w = p.width as usize;
     match (frame.pixels(), out.pixels_mut()) {
-        (Pixels::Gray8(s), Pixels::Gray8(d)) => rows::<u8, 1>(s, d, w, tables),
-        (Pixels::Gray16(s), Pixels::Gray16(d)) => rows::<u16, 1>(s, d, w, tables),
-        (Pixels::Rgb8(s), Pixels::Rgb8(d)) => rows::<u8, 3>(s, d, w, tables),
+        (PixelSlice::Gray8(s), Pixels::Gray8(d)) => rows::<u8, 1>(s, d, w, tables),
+        (PixelSlice::Gray16(s), Pixels::Gray16(d)) => rows::<u16, 1>(s, d, w, tables),
+        (PixelSlice::Rgb8(s), Pixels::Rgb8(d)) => rows::<u8, 3>(s, d, w, tables),
         _ => unreachable!("the output was made in the frame's format"),
     }
     Ok(())

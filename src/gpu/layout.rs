@@ -6,6 +6,9 @@
 //! Rows are padded to a multiple of 4 pixels (`stride`), so a quad's samples
 //! start on a word boundary in every format (1, 2 or 3 bytes per pixel).
 
+use std::borrow::Cow;
+
+use crate::align::warp::{Tables, WarpParams};
 use crate::error::{Error, Result};
 use crate::focus::FocusMeasure;
 use crate::frame::{Frame, FrameView, PixelFormat, PixelSlice, Pixels};
@@ -98,6 +101,82 @@ pub struct BatchParams {
     pub frames: [PushParams; BATCH],
 }
 const _: () = assert!(std::mem::size_of::<BatchParams>() == 16 + 16 * BATCH);
+
+/// The output rows one `warp.wgsl` dispatch writes (uniform `band`), beside
+/// the warp's [`WarpParams`]: rows `y0 .. y0 + rows` of the output, each
+/// `row_words` words long (a band's frame slot: [`Plan::warp_band`]; a whole
+/// frame: [`WarpBand::whole`]).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct WarpBand {
+    pub y0: u32,
+    pub rows: u32,
+    pub row_words: u32,
+    /// [`PixelFormat::code`].
+    pub format: u32,
+}
+const _: () = assert!(std::mem::size_of::<WarpBand>() == 16);
+
+impl WarpBand {
+    /// Every row of a `params.width`-pixel-wide output, each padded to whole
+    /// words.
+    pub fn whole(params: &WarpParams, format: PixelFormat) -> WarpBand {
+        WarpBand {
+            y0: 0,
+            rows: params.height,
+            row_words: (params.width * bytes_per_pixel(format)).div_ceil(4),
+            format: format.code(),
+        }
+    }
+}
+
+/// `warp.wgsl`'s `coords`: the tables' `col_u`, `col_v`, `row_u`, `row_v`
+/// one after the other.
+pub fn warp_coords(t: &Tables) -> Vec<i32> {
+    [&t.col_u, &t.col_v, &t.row_u, &t.row_v]
+        .into_iter()
+        .flatten()
+        .copied()
+        .collect()
+}
+
+/// The frame's bytes as `warp.wgsl`'s `src` reads them: rows unpadded,
+/// Gray16 little-endian, zeros up to a whole number of words; borrowed when
+/// that is the frame's own memory.
+pub fn warp_source<'a>(frame: FrameView<'a>) -> Cow<'a, [u8]> {
+    let bytes: Cow<'a, [u8]> = match frame.pixels() {
+        PixelSlice::Gray8(s) | PixelSlice::Rgb8(s) => Cow::Borrowed(s),
+        PixelSlice::Gray16(s) if cfg!(target_endian = "little") => {
+            Cow::Borrowed(bytemuck::cast_slice(s))
+        }
+        PixelSlice::Gray16(s) => Cow::Owned(s.iter().flat_map(|v| v.to_le_bytes()).collect()),
+    };
+    if bytes.len() % 4 == 0 {
+        return bytes;
+    }
+    let mut v = bytes.into_owned();
+    v.resize(v.len().div_ceil(4) * 4, 0);
+    Cow::Owned(v)
+}
+
+/// A frame from `warp.wgsl`'s output words of a [`WarpBand::whole`] band.
+pub fn unpack_warped(words: &[u32], params: &WarpParams, format: PixelFormat) -> Result<Frame> {
+    let band = WarpBand::whole(params, format);
+    let bytes: &[u8] = bytemuck::cast_slice(words);
+    let (w, h) = (params.width as usize, params.height as usize);
+    let (row_bytes, wb) = (band.row_words as usize * 4, w * format.bytes_per_pixel());
+    let rows = bytes.chunks_exact(row_bytes).take(h).map(|r| &r[..wb]);
+    let pixels = match format {
+        PixelFormat::Gray8 => Pixels::Gray8(rows.flatten().copied().collect()),
+        PixelFormat::Rgb8 => Pixels::Rgb8(rows.flatten().copied().collect()),
+        PixelFormat::Gray16 => Pixels::Gray16(
+            rows.flat_map(|r| r.chunks_exact(2))
+                .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                .collect(),
+        ),
+    };
+    Frame::new(params.width, params.height, pixels)
+}
 
 /// Whether every focus value fits 16 bits, so that the IQM (focus) slots hold
 /// two per word (for IQM the CPU path's u16 lanes use the same test).
@@ -270,6 +349,17 @@ impl Plan {
             .saturating_add(halo)
             .min(self.sweep.height)
             - band.py0
+    }
+
+    /// The `warp.wgsl` band that writes a band's frame rows (with their
+    /// halo) into its frame slot, as [`Plan::pack_band`] packs them.
+    pub fn warp_band(&self, band: &BandParams) -> WarpBand {
+        WarpBand {
+            y0: band.py0,
+            rows: self.frame_rows(band),
+            row_words: band.row_words,
+            format: self.format.code(),
+        }
     }
 
     /// Bytes of a band's packed frame rows (a multiple of 4).

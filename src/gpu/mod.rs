@@ -35,12 +35,15 @@ mod shader;
 mod shared;
 mod stacker;
 pub mod twin;
+mod warper;
 
 use crate::error::{Error, Result};
 
+pub use layout::WarpBand;
 pub use layout::{BandParams, BatchParams, PushParams};
 pub use shared::{auto_context, select_adapter, selected_adapter, shared_context};
 pub use stacker::GpuStacker;
+pub use warper::Warper;
 
 /// Options of the GPU backend.
 #[derive(Debug, Clone, Copy, Default)]

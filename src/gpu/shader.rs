@@ -17,6 +17,7 @@ pub(super) const IQM: &str = include_str!("../../shaders/iqm.wgsl");
 pub(super) const SELECT: &str = include_str!("../../shaders/select.wgsl");
 pub(super) const FINALIZE: &str = include_str!("../../shaders/finalize.wgsl");
 pub(super) const MEASURE: &str = include_str!("../../shaders/measure.wgsl");
+pub(super) const WARP: &str = include_str!("../../shaders/warp.wgsl");
 
 /// The value of a specialisation constant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -84,6 +85,7 @@ mod tests {
     use std::mem::{offset_of, size_of};
 
     use super::*;
+    use crate::align::warp::WarpParams;
     use crate::focus::{FocusMeasure, FocusParams};
     use crate::frame::PixelFormat;
     use crate::gpu::layout::*;
@@ -123,12 +125,14 @@ mod tests {
             1..2,
             [("_pad0", pad), ("_pad1", pad + 4), ("_pad2", pad + 8)],
         );
-        let expected: [Layout; 4] = [
+        let expected: [Layout; 6] = [
             layout!(SweepParams: width, height, planes, format, dispersion_radius,
                 area_radius, plane_um, measure),
             layout!(BandParams: y0, rows, py0, seg_rows, stride, row_words, slot_words, iqm_words),
             layout!(PushParams: plane, inv_plane, neighbour, slot),
             batch,
+            layout!(WarpParams: width, height, src_width, src_height),
+            layout!(WarpBand: y0, rows, row_words, format),
         ];
         let mut seen = 0;
         for (handle, ty) in module.types.iter() {
@@ -177,6 +181,7 @@ mod tests {
             (MEASURE, measure_constants(&p, false)),
             (SELECT, select_constants(false)),
             (FINALIZE, vec![]),
+            (WARP, vec![]),
         ] {
             check_layouts(&validate(&source(src, &c)));
         }
@@ -252,6 +257,7 @@ mod tests {
             }
         }
         validate(&source(FINALIZE, &[]));
+        validate(&source(WARP, &[]));
     }
 
     #[test]
@@ -264,7 +270,8 @@ mod tests {
             .collect();
         files.sort();
         // A new shader goes here, in `source`'s callers and in the tests above.
-        let known = ["common", "finalize", "iqm", "measure", "select"].map(|n| format!("{n}.wgsl"));
+        let known =
+            ["common", "finalize", "iqm", "measure", "select", "warp"].map(|n| format!("{n}.wgsl"));
         assert_eq!(files, known);
     }
 

@@ -8,20 +8,22 @@ use std::sync::{mpsc, Arc};
 
 use super::layout::*;
 use super::shader;
+use super::warper::WarpStage;
 use super::{GpuContext, GpuOptions};
+use crate::align::warp::Tables;
 use crate::error::{Error, Result};
-use crate::frame::FrameView;
+use crate::frame::{Frame, FrameView};
 use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
 
 /// Pushes that may be queued on the device before `push` waits for the oldest.
 const IN_FLIGHT: usize = BATCH;
 
 /// Invocations per workgroup (x) in all four shaders.
-const WORKGROUP: u32 = 64;
+pub(super) const WORKGROUP: u32 = 64;
 
 /// Runs `f` inside error scopes and turns any wgpu error it caused into
 /// [`Error::Gpu`].
-fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+pub(super) fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result<T> {
     let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
     let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
     let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
@@ -33,6 +35,59 @@ fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result
         }
     }
     Ok(t)
+}
+
+/// The compute pipeline of `entry` in the WGSL `src`.
+pub(super) fn pipeline(
+    device: &wgpu::Device,
+    name: &str,
+    src: String,
+    entry: &str,
+) -> wgpu::ComputePipeline {
+    // Bounds checks stay on; only the loop-bounding counter wgpu adds
+    // to every loop is dropped: it hides the constant trip counts, so
+    // nothing unrolls and lavapipe runs the IQM kernel ~10x slower.
+    let mut checks = wgpu::ShaderRuntimeChecks::checked();
+    checks.force_loop_bounding = false;
+    let desc = wgpu::ShaderModuleDescriptor {
+        label: Some(name),
+        source: wgpu::ShaderSource::Wgsl(src.into()),
+    };
+    // SAFETY: every loop in the shaders runs a number of times bounded by
+    // constants or uniforms (radii, rows, batch size, 2 or 4 samples a
+    // word), so none can run forever, which is all that loop bounding guards.
+    let module = unsafe { device.create_shader_module_trusted(desc, checks) };
+    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(name),
+        layout: None,
+        module: &module,
+        entry_point: Some(entry),
+        compilation_options: wgpu::PipelineCompilationOptions {
+            constants: &[],
+            zero_initialize_workgroup_memory: false,
+        },
+        cache: None,
+    })
+}
+
+/// A bind group of `pipe`'s group 0: `res[i]` at binding i.
+pub(super) fn bind_group(
+    device: &wgpu::Device,
+    pipe: &wgpu::ComputePipeline,
+    res: &[wgpu::BindingResource<'_>],
+) -> wgpu::BindGroup {
+    let entries: Vec<_> = (0u32..)
+        .zip(res)
+        .map(|(binding, r)| wgpu::BindGroupEntry {
+            binding,
+            resource: r.clone(),
+        })
+        .collect();
+    device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: None,
+        layout: &pipe.get_bind_group_layout(0),
+        entries: &entries,
+    })
 }
 
 fn whole(b: &wgpu::Buffer) -> wgpu::BindingResource<'_> {
@@ -88,6 +143,8 @@ pub struct GpuStacker {
     /// Host copy of a band's frame rows when they need padding.
     scratch: Vec<u8>,
     in_flight: std::collections::VecDeque<wgpu::SubmissionIndex>,
+    /// `warp.wgsl` for warped pushes, made at the first.
+    warp: Option<WarpStage>,
 }
 
 impl GpuStacker {
@@ -139,32 +196,7 @@ impl GpuStacker {
         let (device, queue) = (&ctx.device, &ctx.queue);
         let sweep = plan.sweep;
         let narrow = plan.narrow;
-        let pipeline = |name: &str, src: String, entry: &str| {
-            // Bounds checks stay on; only the loop-bounding counter wgpu adds
-            // to every loop is dropped: it hides the constant trip counts, so
-            // nothing unrolls and lavapipe runs the IQM kernel ~10x slower.
-            let mut checks = wgpu::ShaderRuntimeChecks::checked();
-            checks.force_loop_bounding = false;
-            let desc = wgpu::ShaderModuleDescriptor {
-                label: Some(name),
-                source: wgpu::ShaderSource::Wgsl(src.into()),
-            };
-            // SAFETY: every loop in the four shaders runs a number of times
-            // bounded by constants or uniforms (radii, rows, batch size), so
-            // none can run forever, which is all that loop bounding guards.
-            let module = unsafe { device.create_shader_module_trusted(desc, checks) };
-            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(name),
-                layout: None,
-                module: &module,
-                entry_point: Some(entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &[],
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            })
-        };
+        let pipeline = |name: &str, src: String, entry: &str| pipeline(device, name, src, entry);
         let point_pass = uses_point_pass(&sweep);
         let measure = shader::source(shader::MEASURE, &shader::measure_constants(&sweep, narrow));
         let (iqm, area) = if point_pass {
@@ -317,6 +349,7 @@ impl GpuStacker {
             staging,
             scratch: Vec::new(),
             in_flight: Default::default(),
+            warp: None,
             plan,
             ctx,
         }
@@ -336,7 +369,7 @@ impl GpuStacker {
     }
 
     fn push_inner(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) {
-        let (device, queue) = (&self.ctx.device, &self.ctx.queue);
+        let queue = &self.ctx.queue;
         let slot = self.batch.count;
         for b in &self.bands {
             let offset = slot as u64 * b.params.slot_words as u64 * 4;
@@ -350,6 +383,48 @@ impl GpuStacker {
                 }
             }
         }
+        let enc = self.ctx.device.create_command_encoder(&Default::default());
+        self.measure(enc, plane, neighbour);
+    }
+
+    /// [`SweepEngine::push_warped`]: the warp writes the frame slot of
+    /// every band (`warp.wgsl`), then the push goes on as
+    /// [`GpuStacker::push_inner`]'s.
+    fn push_warped_inner(
+        &mut self,
+        frame: FrameView<'_>,
+        tables: &Tables,
+        plane: u32,
+        neighbour: Neighbour,
+    ) -> Result<()> {
+        let ctx = self.ctx.clone();
+        let frames: Vec<&wgpu::Buffer> = self.bands.iter().map(|b| &b.frames).collect();
+        let src_bytes = warp_source(frame).len() as u64;
+        let stage = match &mut self.warp {
+            Some(stage) => stage,
+            None => self
+                .warp
+                .insert(WarpStage::new(&ctx, &self.plan, &frames, src_bytes)?),
+        };
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        stage.record(
+            &ctx,
+            &self.plan,
+            &frames,
+            frame,
+            tables,
+            self.batch.count,
+            &mut enc,
+        )?;
+        self.measure(enc, plane, neighbour);
+        Ok(())
+    }
+
+    /// Records the focus measure of the frame in the next slot (already
+    /// uploaded, or written by commands `enc` holds), the selection pass when
+    /// the batch is full, and submits.
+    fn measure(&mut self, mut enc: wgpu::CommandEncoder, plane: u32, neighbour: Neighbour) {
+        let slot = self.batch.count;
         self.batch.frames[slot as usize] = PushParams {
             plane,
             inv_plane: 0xFFFF - plane,
@@ -357,7 +432,6 @@ impl GpuStacker {
             slot,
         };
         self.batch.count += 1;
-        let mut enc = device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
             pass.set_pipeline(&self.iqm);
@@ -481,6 +555,20 @@ impl SweepEngine for GpuStacker {
         scoped(&ctx.device, "pushing a frame", || {
             self.push_inner(frame, plane, neighbour)
         })
+    }
+
+    fn push_warped(
+        &mut self,
+        frame: FrameView<'_>,
+        tables: &Tables,
+        plane: u32,
+        neighbour: Neighbour,
+        _scratch: &mut Frame,
+    ) -> Result<()> {
+        let ctx = self.ctx.clone();
+        scoped(&ctx.device, "pushing a warped frame", || {
+            self.push_warped_inner(frame, tables, plane, neighbour)
+        })?
     }
 
     fn finish(&mut self, planes_pushed: u32) -> Result<StackResult> {

@@ -10,14 +10,16 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::layout::*;
+use crate::align::warp::Tables;
 use crate::error::Result;
-use crate::frame::FrameView;
+use crate::frame::{Frame, FrameView};
 use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
 
 mod finalize;
 mod iqm;
 mod measure;
 mod select;
+mod warp;
 
 pub use finalize::finalize_invocation;
 pub use iqm::iqm_invocation;
@@ -25,6 +27,7 @@ pub use measure::{measure_area_invocation, measure_point_invocation};
 #[cfg(test)]
 use select::load_iqm;
 pub use select::select_invocation;
+pub use warp::{warp_dispatch, warp_invocation};
 
 /// The buffers of one band.
 struct TwinBand {
@@ -97,16 +100,22 @@ impl TwinStacker {
     }
 }
 
-impl SweepEngine for TwinStacker {
-    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()> {
+impl TwinStacker {
+    /// The pushed frame's slot of each band filled by `fill`, then its focus
+    /// measured and the batch advanced, as `GpuStacker`'s push does.
+    fn push_with(
+        &mut self,
+        plane: u32,
+        neighbour: Neighbour,
+        mut fill: impl FnMut(&Plan, &BandParams, &mut [u32]),
+    ) -> Result<()> {
         let slot = self.batch.count;
         let p = self.plan.sweep;
         for b in &mut self.bands {
             let bp = b.params;
             let words = &mut b.frames
                 [(slot * bp.slot_words) as usize..((slot + 1) * bp.slot_words) as usize];
-            self.plan
-                .pack_band(&bp, frame, bytemuck::cast_slice_mut(words));
+            fill(&self.plan, &bp, words);
             let iqm =
                 &mut b.iqm[(slot * bp.iqm_words) as usize..((slot + 1) * bp.iqm_words) as usize];
             if uses_point_pass(&p) {
@@ -139,6 +148,32 @@ impl SweepEngine for TwinStacker {
             self.run_batch();
         }
         Ok(())
+    }
+}
+
+impl SweepEngine for TwinStacker {
+    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()> {
+        self.push_with(plane, neighbour, |plan, bp, words| {
+            plan.pack_band(bp, frame, bytemuck::cast_slice_mut(words))
+        })
+    }
+
+    /// `warp.wgsl`'s dispatch per band straight into the frame slot, as
+    /// `GpuStacker` does.
+    fn push_warped(
+        &mut self,
+        frame: FrameView<'_>,
+        tables: &Tables,
+        plane: u32,
+        neighbour: Neighbour,
+        _scratch: &mut Frame,
+    ) -> Result<()> {
+        let src: Vec<u32> = bytemuck::pod_collect_to_vec(&warp_source(frame));
+        let coords = warp_coords(tables);
+        self.push_with(plane, neighbour, |plan, bp, words| {
+            let band = plan.warp_band(bp);
+            warp_dispatch(&tables.params, &band, &src, &coords, words)
+        })
     }
 
     fn finish(&mut self, planes_pushed: u32) -> Result<StackResult> {
@@ -344,6 +379,65 @@ mod tests {
             }
         }
         assert!(checked >= 15, "{checked} cases checked");
+    }
+
+    /// Warped pushes, `warp.wgsl`'s dispatch per band into the frame slot,
+    /// equal the CPU engine fed the CPU warp's frames, banded or not.
+    #[test]
+    fn twin_warped_pushes_equal_cpu_warped_frames() {
+        use crate::align::warp::{warp, Tables, WarpParams};
+        use crate::align::Transform;
+        let cases = [
+            (17, 13, PixelFormat::Gray8, FocusMeasure::Iqm, u64::MAX),
+            (6, 30, PixelFormat::Rgb8, FocusMeasure::Tenengrad, 2600),
+            (10, 23, PixelFormat::Gray16, FocusMeasure::Iqm, 3000),
+        ];
+        for (i, &(w, h, format, measure, max_binding)) in cases.iter().enumerate() {
+            let n = 5;
+            let config = StackConfig::new(w, h, format, n)
+                .with_focus(FocusParams {
+                    dispersion_radius: 1,
+                    area_radius: 2,
+                })
+                .with_measure(measure);
+            let (sw, sh) = (w + 3, h - 2);
+            let fr = frames(sw, sh, format, n, i as u64 + 3);
+            let lim = limits(max_binding, 4);
+            let plan = Plan::new(&config, &lim).unwrap();
+            if max_binding != u64::MAX {
+                assert!(plan.bands.len() > 1, "case {i}: one band");
+            }
+            let mut twin = TwinStacker::new(&config, &lim).unwrap();
+            let mut cpu = CpuStacker::new(&config);
+            let mut scratch = Frame::zeros(1, 1, format).unwrap();
+            for (k, f) in fr.iter().enumerate() {
+                let m = Transform::similarity(
+                    1.0 + 0.01 * k as f64,
+                    (k as f64 * 0.7).to_radians(),
+                    0.37 * k as f64 - 1.0,
+                    -0.61 * k as f64,
+                );
+                let params = WarpParams {
+                    width: w,
+                    height: h,
+                    src_width: sw,
+                    src_height: sh,
+                };
+                let t = Tables::new(&m, params).unwrap();
+                let nb = if k == 0 {
+                    Neighbour::None
+                } else {
+                    Neighbour::Below
+                };
+                twin.push_warped(f.view(), &t, k as u32, nb, &mut scratch)
+                    .unwrap();
+                let warped = warp(f, &m, w, h).unwrap();
+                cpu.push(warped.view(), k as u32, nb).unwrap();
+            }
+            let want = cpu.finish(n as u32).unwrap();
+            let got = twin.finish(n as u32).unwrap();
+            crate::stack::assert_same(&got, &want, &format!("case {i}"));
+        }
     }
 
     #[test]

@@ -352,6 +352,20 @@ pub struct BackendChoice {
 /// One engine's side of a sweep; [`Stacker`] validates before calling.
 pub(crate) trait SweepEngine: Send {
     fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()>;
+    /// [`SweepEngine::push`] of `frame` warped by `tables` (checked against
+    /// the frame and the sweep); an engine that does not warp on its device
+    /// warps on the CPU into `scratch` ([`crate::align::warp::warp_into`]).
+    fn push_warped(
+        &mut self,
+        frame: FrameView<'_>,
+        tables: &crate::align::warp::Tables,
+        plane: u32,
+        neighbour: Neighbour,
+        scratch: &mut Frame,
+    ) -> Result<()> {
+        crate::align::warp::warp_into(frame, tables, scratch)?;
+        self.push(scratch.view(), plane, neighbour)
+    }
     fn finish(&mut self, planes_pushed: u32) -> Result<StackResult>;
     /// [`SweepEngine::finish`] into an earlier result's buffers, where the
     /// engine can reuse them.
@@ -372,6 +386,8 @@ pub struct Stacker {
     pushed: Vec<bool>,
     pushed_count: usize,
     last_plane: Option<usize>,
+    /// The CPU warp's output for [`Stacker::push_warped`].
+    warp_scratch: Frame,
 }
 
 impl Stacker {
@@ -444,6 +460,7 @@ impl Stacker {
             pushed: vec![false; config.planes],
             pushed_count: 0,
             last_plane: None,
+            warp_scratch: Frame::zeros(1, 1, config.format).expect("a 1x1 frame"),
             config,
         }
     }
@@ -465,13 +482,59 @@ impl Stacker {
     /// Feeds the frame taken at focal plane `plane` (0 ≤ plane < N), in any order.
     pub fn push<'a>(&mut self, frame: impl Into<FrameView<'a>>, plane: usize) -> Result<()> {
         let frame = frame.into();
+        let neighbour = self.check(frame, (frame.width(), frame.height()), plane)?;
+        self.engine.push(frame, plane as u32, neighbour)?;
+        self.pushed_plane(plane);
+        Ok(())
+    }
+
+    /// [`Stacker::push`] of `frame` resampled into the reference geometry by
+    /// `tables` ([`crate::align::warp`]: the frame is
+    /// `tables.params.src_width`×`src_height`, the output the sweep's size),
+    /// the stream's align stage before the focus measure (docs/design.md).
+    /// The GPU backend warps on the device (`shaders/warp.wgsl`) straight
+    /// into the frame's slot; the CPU backend runs
+    /// [`crate::align::warp::warp_into`]. Both give the same pixels, so the
+    /// result equals pushing [`crate::align::warp::warp`]'s frame.
+    pub fn push_warped<'a>(
+        &mut self,
+        frame: impl Into<FrameView<'a>>,
+        plane: usize,
+        tables: &crate::align::warp::Tables,
+    ) -> Result<()> {
+        let frame = frame.into();
+        tables.check()?;
+        let p = tables.params;
+        if (frame.width(), frame.height()) != (p.src_width, p.src_height) {
+            return Err(Error::SizeMismatch {
+                want_w: p.src_width,
+                want_h: p.src_height,
+                got_w: frame.width(),
+                got_h: frame.height(),
+            });
+        }
+        let neighbour = self.check(frame, (p.width, p.height), plane)?;
+        self.engine.push_warped(
+            frame,
+            tables,
+            plane as u32,
+            neighbour,
+            &mut self.warp_scratch,
+        )?;
+        self.pushed_plane(plane);
+        Ok(())
+    }
+
+    /// Checks a push of `frame` whose output is `size` at `plane`; the
+    /// neighbour it is of the last push.
+    fn check(&self, frame: FrameView<'_>, size: (u32, u32), plane: usize) -> Result<Neighbour> {
         let c = &self.config;
-        if frame.width() != c.width || frame.height() != c.height {
+        if size != (c.width, c.height) {
             return Err(Error::SizeMismatch {
                 want_w: c.width,
                 want_h: c.height,
-                got_w: frame.width(),
-                got_h: frame.height(),
+                got_w: size.0,
+                got_h: size.1,
             });
         }
         if frame.format() != c.format {
@@ -489,16 +552,17 @@ impl Stacker {
         if self.pushed[plane] {
             return Err(Error::DuplicatePlane(plane));
         }
-        let neighbour = match self.last_plane {
+        Ok(match self.last_plane {
             Some(last) if last + 1 == plane => Neighbour::Below,
             Some(last) if last == plane + 1 => Neighbour::Above,
             _ => Neighbour::None,
-        };
-        self.engine.push(frame, plane as u32, neighbour)?;
+        })
+    }
+
+    fn pushed_plane(&mut self, plane: usize) {
         self.pushed[plane] = true;
         self.pushed_count += 1;
         self.last_plane = Some(plane);
-        Ok(())
     }
 
     /// Processes now the frames the engine holds for batching (the CPU
