@@ -6,8 +6,10 @@
 
 use std::sync::{Arc, OnceLock};
 
+use allfocus::align::warp::{warp, Tables, WarpParams};
+use allfocus::align::Transform;
 use allfocus::focus::{measure_reference, FocusMeasure};
-use allfocus::gpu::{GpuContext, GpuOptions, GpuStacker};
+use allfocus::gpu::{GpuContext, GpuOptions, GpuStacker, Warper};
 use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker};
 use proptest::prelude::*;
 
@@ -432,5 +434,124 @@ fn adapters_are_listed_and_auto_prefers_hardware() {
                 assert!(reason.contains(&ctx.info.name), "{reason}");
             }
         }
+    }
+}
+
+/// The warps the GPU warp tests run: identity, pure shifts (whole and
+/// fractional), a similarity of scale 1.03 and 1°, a rotation about the
+/// centre with a shrink, shifts that take part of the frame and all of it
+/// out of view, and an affine map with shear.
+fn warp_transforms() -> Vec<(&'static str, Transform)> {
+    vec![
+        ("identity", Transform::IDENTITY),
+        ("shift 3,-2", Transform::translation(3.0, -2.0)),
+        ("shift 2.37,-1.61", Transform::translation(2.37, -1.61)),
+        (
+            "similarity 1.03 1°",
+            Transform::similarity(1.03, 1f64.to_radians(), -0.8, 1.3),
+        ),
+        (
+            "similarity 0.97 -2°",
+            Transform::similarity(0.97, -2f64.to_radians(), 9.5, -6.25),
+        ),
+        ("partly out of view", Transform::translation(-30.0, 12.0)),
+        ("out of view", Transform::translation(100.5, -80.25)),
+        (
+            "affine",
+            Transform {
+                m: [[1.02, 0.05, -1.7], [-0.03, 0.96, 2.2]],
+            },
+        ),
+    ]
+}
+
+fn warp_tables(m: &Transform, src: (u32, u32), out: (u32, u32)) -> Tables {
+    let params = WarpParams {
+        width: out.0,
+        height: out.1,
+        src_width: src.0,
+        src_height: src.1,
+    };
+    Tables::new(m, params).unwrap()
+}
+
+/// `warp.wgsl` through [`Warper`] equals the CPU warp bit for bit, in every
+/// format, at odd sizes (37×23 → 41×29 and others, rows not whole words).
+#[test]
+fn warp_gpu_equals_cpu_bit_for_bit() {
+    let Some(ctx) = ctx() else { return };
+    let warper = Warper::new(ctx).unwrap();
+    let mut checked = 0;
+    for format in [PixelFormat::Gray8, PixelFormat::Gray16, PixelFormat::Rgb8] {
+        for (src, out) in [
+            ((37, 23), (41, 29)),
+            ((41, 29), (37, 23)),
+            ((1, 1), (3, 2)),
+            ((64, 16), (64, 16)),
+        ] {
+            let f = &frames(src.0, src.1, format, 1, checked, format.max_value())[0];
+            for (name, m) in warp_transforms() {
+                let want = warp(f, &m, out.0, out.1).unwrap();
+                let got = warper.warp(f, &warp_tables(&m, src, out)).unwrap();
+                assert_eq!(got, want, "{format:?} {src:?} -> {out:?} {name}");
+                checked += 1;
+            }
+        }
+    }
+    // A frame that is not the tables' source is an error.
+    let f = &frames(8, 8, PixelFormat::Gray8, 1, 1, 255)[0];
+    let t = warp_tables(&Transform::IDENTITY, (9, 8), (8, 8));
+    assert!(warper.warp(f, &t).is_err());
+}
+
+/// `Stacker::push_warped` on the GPU (the warp writes each band's frame
+/// slot) equals the GPU fed the CPU warp's frames exactly, and the CPU
+/// backend's `push_warped` within [`compare`]'s tolerance, banded or not.
+#[test]
+fn warped_pushes_gpu_equal_cpu() {
+    let Some(ctx) = ctx() else { return };
+    let n = 8;
+    for (format, measure) in [
+        (PixelFormat::Gray8, FocusMeasure::Iqm),
+        (PixelFormat::Gray16, FocusMeasure::Mlap),
+        (PixelFormat::Rgb8, FocusMeasure::Tenengrad),
+    ] {
+        let (src, out) = ((37, 53), (41, 61));
+        let config = StackConfig::new(out.0, out.1, format, n).with_measure(measure);
+        let fr = frames(src.0, src.1, format, n, 17, 7);
+        let ms = warp_transforms();
+        let tables: Vec<Tables> = (0..n)
+            .map(|k| warp_tables(&ms[k % ms.len()].1, src, out))
+            .collect();
+        let warped: Vec<Frame> = (0..n)
+            .map(|k| warp(&fr[k], &ms[k % ms.len()].1, out.0, out.1).unwrap())
+            .collect();
+        let tiny = GpuOptions {
+            max_binding_bytes: Some(24 * 1024),
+        };
+        for options in [GpuOptions::default(), tiny] {
+            let mut gpu = Stacker::with_gpu(config, ctx.clone(), options).unwrap();
+            let mut cpu = Stacker::new(config, Backend::Cpu).unwrap();
+            for k in 0..n {
+                gpu.push_warped(&fr[k], k, &tables[k]).unwrap();
+                cpu.push_warped(&fr[k], k, &tables[k]).unwrap();
+            }
+            let (g, c) = (gpu.finish().unwrap(), cpu.finish().unwrap());
+            let order: Vec<usize> = (0..n).collect();
+            let mut plain = Stacker::with_gpu(config, ctx.clone(), options).unwrap();
+            let want = sweep(&mut plain, &warped, &order);
+            assert_eq!(g, want, "{format:?} {measure:?} {options:?}");
+            compare(&g, &c, &config, &warped).unwrap();
+        }
+        let bands = GpuStacker::new(ctx.clone(), &config, tiny)
+            .unwrap()
+            .band_count();
+        assert!(bands >= 2, "{format:?}: {bands} bands");
+        // Tables of another output size, or a frame not theirs, are errors.
+        let mut gpu = Stacker::with_gpu(config, ctx.clone(), GpuOptions::default()).unwrap();
+        let t = warp_tables(&Transform::IDENTITY, src, (out.0 - 1, out.1));
+        assert!(gpu.push_warped(&fr[0], 0, &t).is_err());
+        assert!(gpu.push_warped(&warped[0], 0, &tables[0]).is_err());
+        assert_eq!(gpu.planes_pushed(), 0);
     }
 }
