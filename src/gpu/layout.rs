@@ -151,7 +151,7 @@ pub fn warp_source<'a>(frame: FrameView<'a>) -> Cow<'a, [u8]> {
         }
         PixelSlice::Gray16(s) => Cow::Owned(s.iter().flat_map(|v| v.to_le_bytes()).collect()),
     };
-    if bytes.len() % 4 == 0 {
+    if bytes.len().is_multiple_of(4) {
         return bytes;
     }
     let mut v = bytes.into_owned();

@@ -1,9 +1,15 @@
 //! The GPU backend: the streaming stacker as WGSL compute shaders (top-level
 //! `shaders/`) on wgpu, bit-exact with the CPU path on every integer output.
 //!
-//! Four kernels, each with a CPU twin in [`twin`] on the same parameter
+//! Five kernels, each with a CPU twin in [`twin`] on the same parameter
 //! structs ([`crate::stack::SweepParams`] plus [`BandParams`] /
-//! [`BatchParams`]):
+//! [`BatchParams`]; [`crate::align::warp::WarpParams`] plus [`WarpBand`]
+//! for the warp):
+//! - `warp.wgsl`: the align stage's warp (docs/design.md), bilinear in
+//!   fixed point on the tables of [`crate::align::warp::Tables`], so its
+//!   pixels equal the CPU warp's bit for bit; one invocation per output
+//!   word. [`Warper`] warps one frame; `Stacker::push_warped` warps in the
+//!   stream, straight into each band's frame slot before the focus measure;
 //! - `iqm.wgsl`: paper A Eq. (1), D and the (2a+1)² area sum of one frame.
 //!   One invocation walks a segment of rows for a quad of 4 columns with a
 //!   sliding window in registers (no shared memory, no barriers);

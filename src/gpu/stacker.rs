@@ -18,7 +18,7 @@ use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
 /// Pushes that may be queued on the device before `push` waits for the oldest.
 const IN_FLIGHT: usize = BATCH;
 
-/// Invocations per workgroup (x) in all four shaders.
+/// Invocations per workgroup (x) in all five shaders.
 pub(super) const WORKGROUP: u32 = 64;
 
 /// Runs `f` inside error scopes and turns any wgpu error it caused into
@@ -398,24 +398,17 @@ impl GpuStacker {
         neighbour: Neighbour,
     ) -> Result<()> {
         let ctx = self.ctx.clone();
-        let frames: Vec<&wgpu::Buffer> = self.bands.iter().map(|b| &b.frames).collect();
-        let src_bytes = warp_source(frame).len() as u64;
         let stage = match &mut self.warp {
             Some(stage) => stage,
-            None => self
-                .warp
-                .insert(WarpStage::new(&ctx, &self.plan, &frames, src_bytes)?),
+            None => {
+                let frames: Vec<&wgpu::Buffer> = self.bands.iter().map(|b| &b.frames).collect();
+                let src_bytes = warp_source(frame).len() as u64;
+                self.warp
+                    .insert(WarpStage::new(&ctx, &self.plan, &frames, src_bytes)?)
+            }
         };
         let mut enc = ctx.device.create_command_encoder(&Default::default());
-        stage.record(
-            &ctx,
-            &self.plan,
-            &frames,
-            frame,
-            tables,
-            self.batch.count,
-            &mut enc,
-        )?;
+        stage.record(&ctx, frame, tables, self.batch.count, &mut enc)?;
         self.measure(enc, plane, neighbour);
         Ok(())
     }

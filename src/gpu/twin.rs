@@ -1,10 +1,11 @@
-//! CPU twins of the four shaders, written loop for loop like the WGSL so the
+//! CPU twins of the five shaders, written loop for loop like the WGSL so the
 //! two can be read side by side, one file per shader named after it
 //! (`twin/iqm.rs` beside `shaders/iqm.wgsl`), on the same parameter structs
-//! ([`crate::stack::SweepParams`], [`BandParams`], [`BatchParams`]) and the
-//! same buffer layout ([`super::layout`]). [`TwinStacker`] runs the whole GPU algorithm
-//! (bands, halos, quads, batches) on the CPU; unit tests check it against the
-//! CPU engine, so a layout bug shows up without a GPU.
+//! ([`crate::stack::SweepParams`], [`BandParams`], [`BatchParams`],
+//! [`crate::align::warp::WarpParams`], [`WarpBand`]) and the same buffer
+//! layout ([`super::layout`]). [`TwinStacker`] runs the whole GPU algorithm
+//! (bands, halos, quads, batches, warped pushes) on the CPU; unit tests check
+//! it against the CPU engine, so a layout bug shows up without a GPU.
 
 // Index loops on purpose: they read like the WGSL beside them.
 #![allow(clippy::needless_range_loop)]

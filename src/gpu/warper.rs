@@ -185,13 +185,23 @@ pub(super) struct WarpStage {
     coords: wgpu::Buffer,
     src: wgpu::Buffer,
     src_bytes: u64,
-    /// Per band: its `WarpBand` uniform, and one bind group per frame slot
-    /// (writing that slot).
-    bands: Vec<(WarpBand, wgpu::Buffer, Vec<wgpu::BindGroup>)>,
+    bands: Vec<StageBand>,
+}
+
+/// One band of the stacker as the warp writes it.
+struct StageBand {
+    band: WarpBand,
+    uniform: wgpu::Buffer,
+    /// The band's frame slots, `slot_bytes` each.
+    frames: wgpu::Buffer,
+    slot_bytes: u64,
+    /// One per frame slot, writing that slot.
+    groups: Vec<wgpu::BindGroup>,
 }
 
 impl WarpStage {
-    /// The stage for `plan`, its source buffer `src_bytes` long.
+    /// The stage for `plan`, whose bands' frame slots are `frames`, its
+    /// source buffer `src_bytes` long.
     pub(super) fn new(
         ctx: &GpuContext,
         plan: &Plan,
@@ -202,15 +212,20 @@ impl WarpStage {
         let bands = plan
             .bands
             .iter()
-            .map(|b| {
+            .zip(frames)
+            .map(|(b, &frames)| {
                 let band = plan.warp_band(b);
                 dispatchable(ctx, &band)?;
-                Ok((
+                Ok(StageBand {
                     band,
-                    uniform(device, "warp band", bytemuck::bytes_of(&band), queue),
-                ))
+                    uniform: uniform(device, "warp band", bytemuck::bytes_of(&band), queue),
+                    frames: frames.clone(),
+                    slot_bytes: b.slot_words as u64 * 4,
+                    groups: Vec::new(),
+                })
             })
             .collect::<Result<Vec<_>>>()?;
+        fits(ctx, "a frame to warp", src_bytes)?;
         let (w, h) = (plan.sweep.width as u64, plan.sweep.height as u64);
         let mut stage = WarpStage {
             pipeline: warp_pipeline(device),
@@ -218,35 +233,29 @@ impl WarpStage {
             coords: storage(device, "warp coords", 2 * (w + h) * 4),
             src: storage(device, "warp src", src_bytes),
             src_bytes,
-            bands: bands
-                .into_iter()
-                .map(|(band, buf)| (band, buf, Vec::new()))
-                .collect(),
+            bands,
         };
-        stage.bind(device, plan, frames);
+        stage.bind(device);
         Ok(stage)
     }
 
     /// The bind groups of every band's slots.
-    fn bind(&mut self, device: &wgpu::Device, plan: &Plan, frames: &[&wgpu::Buffer]) {
-        for ((_, band_buf, groups), (b, frames)) in
-            self.bands.iter_mut().zip(plan.bands.iter().zip(frames))
-        {
-            let slot_bytes = b.slot_words as u64 * 4;
-            *groups = (0..BATCH as u64)
+    fn bind(&mut self, device: &wgpu::Device) {
+        for b in &mut self.bands {
+            b.groups = (0..BATCH as u64)
                 .map(|k| {
                     bind_group(
                         device,
                         &self.pipeline,
                         &[
                             self.params.as_entire_binding(),
-                            band_buf.as_entire_binding(),
+                            b.uniform.as_entire_binding(),
                             self.src.as_entire_binding(),
                             self.coords.as_entire_binding(),
                             wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                                buffer: frames,
-                                offset: k * slot_bytes,
-                                size: std::num::NonZeroU64::new(slot_bytes),
+                                buffer: &b.frames,
+                                offset: k * b.slot_bytes,
+                                size: std::num::NonZeroU64::new(b.slot_bytes),
                             }),
                         ],
                     )
@@ -256,12 +265,10 @@ impl WarpStage {
     }
 
     /// Uploads `frame` and `tables` (checked by the caller against the
-    /// plan) and records the warp of every band into frame slot `slot`.
+    /// sweep) and records the warp of every band into frame slot `slot`.
     pub(super) fn record(
         &mut self,
         ctx: &GpuContext,
-        plan: &Plan,
-        frames: &[&wgpu::Buffer],
         frame: FrameView<'_>,
         tables: &Tables,
         slot: u32,
@@ -274,16 +281,16 @@ impl WarpStage {
             fits(ctx, "a frame to warp", bytes)?;
             self.src = storage(device, "warp src", bytes);
             self.src_bytes = bytes;
-            self.bind(device, plan, frames);
+            self.bind(device);
         }
         queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&tables.params));
         queue.write_buffer(&self.coords, 0, bytemuck::cast_slice(&warp_coords(tables)));
         queue.write_buffer(&self.src, 0, &src);
         let mut pass = enc.begin_compute_pass(&Default::default());
         pass.set_pipeline(&self.pipeline);
-        for (band, _, groups) in &self.bands {
-            pass.set_bind_group(0, &groups[slot as usize], &[]);
-            pass.dispatch_workgroups(band.row_words.div_ceil(WORKGROUP), band.rows, 1);
+        for b in &self.bands {
+            pass.set_bind_group(0, &b.groups[slot as usize], &[]);
+            pass.dispatch_workgroups(b.band.row_words.div_ceil(WORKGROUP), b.band.rows, 1);
         }
         Ok(())
     }
