@@ -618,3 +618,56 @@ pub(crate) fn assert_same(got: &StackResult, want: &StackResult, tag: &str) {
     assert_eq!(got.depth_um, want.depth_um, "{tag}");
     assert_eq!(got.confidence, want.confidence, "{tag}");
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::align::warp::{warp, Tables, WarpParams};
+    use crate::align::Transform;
+
+    /// `push_warped` on the CPU backend equals pushing the CPU warp's frame;
+    /// tables or frames that do not fit the sweep are errors that push
+    /// nothing.
+    #[test]
+    fn push_warped_on_the_cpu_equals_pushing_the_warped_frame() {
+        let (sw, sh, w, h) = (23, 17, 21, 19);
+        let config = StackConfig::new(w, h, PixelFormat::Rgb8, 3);
+        let frames: Vec<Frame> = (0..3u32)
+            .map(|k| {
+                let v = (0..sw * sh * 3).map(|i| ((i * 37 + k * 101) % 251) as u8);
+                Frame::rgb8(sw, sh, v.collect()).unwrap()
+            })
+            .collect();
+        let params = WarpParams {
+            width: w,
+            height: h,
+            src_width: sw,
+            src_height: sh,
+        };
+        let m = |k: usize| Transform::similarity(1.0 + 0.02 * k as f64, 0.01, 1.5, -0.75);
+        let mut warped = Stacker::new(config, Backend::Cpu).unwrap();
+        let mut plain = Stacker::new(config, Backend::Cpu).unwrap();
+        for (k, f) in frames.iter().enumerate() {
+            let t = Tables::new(&m(k), params).unwrap();
+            warped.push_warped(f, k, &t).unwrap();
+            plain.push(&warp(f, &m(k), w, h).unwrap(), k).unwrap();
+        }
+        assert_same(&warped.finish().unwrap(), &plain.finish().unwrap(), "cpu");
+        let wrong_out = Tables::new(
+            &m(0),
+            WarpParams {
+                width: w + 1,
+                ..params
+            },
+        )
+        .unwrap();
+        assert!(warped.push_warped(&frames[0], 0, &wrong_out).is_err());
+        let t = Tables::new(&m(0), params).unwrap();
+        let other = Frame::rgb8(sw, sh + 1, vec![0; (sw * (sh + 1) * 3) as usize]).unwrap();
+        assert!(warped.push_warped(&other, 0, &t).is_err());
+        let mut short = t.clone();
+        short.row_v.pop();
+        assert!(warped.push_warped(&frames[0], 0, &short).is_err());
+        assert_eq!(warped.planes_pushed(), 0);
+    }
+}
