@@ -62,7 +62,16 @@ pub struct EvalReport {
     pub swing_um: f64,
     pub plane_um: f64,
     pub aif: AifScores,
+    /// The result's best depth ([`StackResult::best_depth_um`]: the
+    /// regularised one when there is one) over the truth's mask.
     pub depth: DepthScores,
+    /// The paper's per-pixel depth, when `depth` is the regularised one.
+    pub depth_raw: Option<DepthScores>,
+    /// `depth` over the pixels both the truth's mask and the result's
+    /// validity mask (`mask.png`) hold.
+    pub depth_trusted: Option<DepthScores>,
+    /// The fraction of the image the validity mask trusts.
+    pub trusted_fraction: Option<f64>,
 }
 
 /// Compares a stack result with the ground truth of the stack it came from.
@@ -110,8 +119,15 @@ pub fn evaluate(truth: &Truth, result: &StackResult) -> Result<EvalReport> {
         .iter()
         .map(|&h| (h as f64 * swing / 256.0) as f32)
         .collect();
+    let best = result.best_depth_um();
+    if best.len() != n {
+        return Err(Error::BufferLength {
+            want: n,
+            got: best.len(),
+        });
+    }
     let mut depth = depth_scores(
-        &result.depth_um,
+        best,
         &truth.depth_um,
         &truth.depth_mask,
         &result.confidence,
@@ -133,6 +149,30 @@ pub fn evaluate(truth: &Truth, result: &StackResult) -> Result<EvalReport> {
         plane_um,
     )
     .rmse_um;
+    let regularized = !result.depth_regularized_um.is_empty();
+    let depth_raw = regularized.then(|| {
+        let mut raw = depth_scores(
+            &result.depth_um,
+            &truth.depth_um,
+            &truth.depth_mask,
+            &result.confidence,
+            plane_um,
+        );
+        (raw.index_rmse_um, raw.height_rmse_um) = (depth.index_rmse_um, depth.height_rmse_um);
+        raw
+    });
+    let masked = result.trusted.len() == n;
+    let depth_trusted = masked.then(|| {
+        let both: Vec<bool> = truth
+            .depth_mask
+            .iter()
+            .zip(&result.trusted)
+            .map(|(&a, &b)| a && b)
+            .collect();
+        depth_scores(best, &truth.depth_um, &both, &result.confidence, plane_um)
+    });
+    let trusted_fraction =
+        masked.then(|| result.trusted.iter().filter(|&&t| t).count() as f64 / n as f64);
     Ok(EvalReport {
         width: truth.width,
         height: truth.height,
@@ -141,6 +181,9 @@ pub fn evaluate(truth: &Truth, result: &StackResult) -> Result<EvalReport> {
         plane_um,
         aif,
         depth,
+        depth_raw,
+        depth_trusted,
+        trusted_fraction,
     })
 }
 

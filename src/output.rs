@@ -8,7 +8,10 @@
 //! | [`AIF_PNG`] (or [`AIF_TIF`] for 16-bit input) | the All-In-Focus image, in the input's format |
 //! | [`HEIGHT_PNG`] | the HEIGHT map, 8-bit grey (paper B Eq. 3) |
 //! | [`INDEX_PNG`] | the sharpest plane k of every pixel, 16-bit grey |
-//! | [`DEPTH_TIF`] | the sub-plane depth above plane 0, µm, 32-bit float |
+//! | [`DEPTH_TIF`] | the depth above plane 0, µm, 32-bit float: regularised (src/depth/mod.rs) unless `--depth-filter none`, else the paper's sub-plane depth |
+//! | [`DEPTH_RAW_TIF`] | the paper's sub-plane depth, when `depth.tif` is the regularised one |
+//! | [`MASK_PNG`] | 255 where the depth is trusted, 0 elsewhere (with the regularised depth) |
+//! | [`DEPTH_COLOR_PNG`] | the depth in colour (Turbo), untrusted pixels grey (with the regularised depth) |
 //! | [`CONFIDENCE_TIF`] | the confidence in [0, 1), 32-bit float |
 //! | [`ALIGN_JSON`] | every plane's transform, when the frames were aligned |
 //! | [`SUMMARY_JSON`] | [`Summary`]: sizes, backend, parameters, alignment, timings, inputs and the files written |
@@ -28,9 +31,11 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::align::{AlignMode, AlignModel, Alignment};
+use crate::depth::{DepthFilter, DepthFilterParams};
 use crate::error::{Error, Result};
 use crate::focus::FocusMeasure;
-use crate::frame::{FrameView, PixelFormat, PixelSlice};
+use crate::frame::{Frame, FrameView, PixelFormat, PixelSlice, Pixels};
+use crate::fusion::Fusion;
 use crate::io::{self, Staged};
 use crate::stack::StackResult;
 
@@ -44,6 +49,12 @@ pub const HEIGHT_PNG: &str = "height.png";
 pub const INDEX_PNG: &str = "index.png";
 /// The sub-plane depth in µm, a 32-bit float TIFF.
 pub const DEPTH_TIF: &str = "depth.tif";
+/// The paper's per-pixel depth when `depth.tif` holds the regularised one.
+pub const DEPTH_RAW_TIF: &str = "depth_raw.tif";
+/// Trusted pixels: 8-bit grey, 255 = trusted.
+pub const MASK_PNG: &str = "mask.png";
+/// The depth in colour, untrusted pixels grey.
+pub const DEPTH_COLOR_PNG: &str = "depth_color.png";
 /// The confidence in [0, 1), a 32-bit float TIFF.
 pub const CONFIDENCE_TIF: &str = "confidence.tif";
 /// The [`Summary`] of the stack.
@@ -60,6 +71,12 @@ pub struct Parameters {
     pub swing_um: f32,
     pub plane_um: f32,
     pub descending: bool,
+    /// `--depth-filter`: how `depth.tif` was regularised.
+    pub depth_filter: DepthFilter,
+    /// The regularisation's parameters; null with `--depth-filter none`.
+    pub depth_filter_params: Option<DepthFilterParams>,
+    /// `--fusion`: how the AIF was made.
+    pub fusion: Fusion,
 }
 
 /// `summary.json`'s `alignment`.
@@ -99,6 +116,11 @@ pub struct Timings {
     pub decode_s: f64,
     /// Pushing the frames and finishing the sweep.
     pub compute_s: f64,
+    /// Regularising the depth.
+    pub depth_s: f64,
+    /// The fusion's second pass over the planes (decoding them again, when
+    /// they were not kept, counts in `decode_s`).
+    pub fusion_s: f64,
     /// Encoding and writing the outputs (not yet synced).
     pub encode_s: f64,
     /// From the start to the outputs written; their sync and rename follow.
@@ -199,15 +221,48 @@ pub fn image_jobs(r: &StackResult) -> Result<Vec<OutputJob<'_>>> {
     } else {
         OutputJob::new(AIF_PNG, |p| io::stage_png(p, &r.aif))
     };
-    Ok(vec![
+    let mut jobs = vec![
         aif,
         OutputJob::new(HEIGHT_PNG, move |p| io::stage_png(p, height_map)),
         OutputJob::new(INDEX_PNG, move |p| io::stage_png(p, index)),
-        OutputJob::new(DEPTH_TIF, move |p| io::stage_tiff_f32(p, w, h, &r.depth_um)),
+        OutputJob::new(DEPTH_TIF, move |p| {
+            io::stage_tiff_f32(p, w, h, r.best_depth_um())
+        }),
         OutputJob::new(CONFIDENCE_TIF, move |p| {
             io::stage_tiff_f32(p, w, h, &r.confidence)
         }),
-    ])
+    ];
+    if !r.depth_regularized_um.is_empty() {
+        jobs.extend([
+            OutputJob::new(DEPTH_RAW_TIF, move |p| {
+                io::stage_tiff_f32(p, w, h, &r.depth_um)
+            }),
+            OutputJob::new(MASK_PNG, move |p| {
+                let mask: Vec<u8> = r.trusted.iter().map(|&t| if t { 255 } else { 0 }).collect();
+                io::stage_png(p, FrameView::new(w, h, PixelSlice::Gray8(&mask))?)
+            }),
+            OutputJob::new(DEPTH_COLOR_PNG, move |p| io::stage_png(p, &depth_color(r)?)),
+        ]);
+    }
+    Ok(jobs)
+}
+
+/// The depth in colour: Turbo over 0 … SWING (plane 0 blue). With the
+/// regularised depth, untrusted pixels are grey; without it, pixels are
+/// dimmed by their confidence ([`io::colorize_depth`]).
+pub fn depth_color(r: &StackResult) -> Result<Frame> {
+    let range = (0.0, r.swing_um);
+    if r.trusted.is_empty() {
+        return io::colorize_depth(r.width, r.height, &r.depth_um, Some(&r.confidence), range);
+    }
+    let color = io::colorize_depth(r.width, r.height, r.best_depth_um(), None, range)?;
+    let Pixels::Rgb8(mut rgb) = color.into_pixels() else {
+        unreachable!("colorize_depth makes RGB")
+    };
+    for (px, _) in rgb.chunks_exact_mut(3).zip(&r.trusted).filter(|(_, &t)| !t) {
+        px.copy_from_slice(&[128, 128, 128]);
+    }
+    Frame::rgb8(r.width, r.height, rgb)
 }
 
 /// Stages `jobs` in the directory `out`, in parallel on the rayon pool
@@ -321,6 +376,9 @@ mod tests {
                 swing_um: 2.0,
                 plane_um: 1.0,
                 descending: false,
+                depth_filter: DepthFilter::None,
+                depth_filter_params: None,
+                fusion: Fusion::Select,
             },
             alignment: AlignSummary {
                 mode: AlignMode::None,
@@ -340,6 +398,8 @@ mod tests {
                 setup_s: 0.0,
                 decode_s: 0.0,
                 compute_s: 0.0,
+                depth_s: 0.0,
+                fusion_s: 0.0,
                 encode_s: 0.0,
                 total_s: 1.0,
             },

@@ -442,16 +442,21 @@ fn correlation(t: &Level, i: &Level, m: &Transform) -> Option<f64> {
 }
 
 /// Whether moving by a transform explains the pair better than leaving it
-/// as it is: the decorrelation `1 − ρ` must fall by at least a third. A
-/// blurring object grows from plane to plane, which a scale explains a
-/// little; a real motion of a textured scene decorrelates it many times
-/// more than what is left after alignment.
-pub fn significant(identity_score: f64, score: f64) -> bool {
-    (1.0 - identity_score) > SIGNIFICANCE * (1.0 - score).max(1e-6)
+/// as it is: the decorrelation `1 − ρ` must fall by a factor of
+/// [`SIGNIFICANCE`]. A blurring object grows from plane to plane, which a
+/// scale explains a little (inclined glass fingers of a still simulated
+/// stack: factors 1.03–2.2, most fits not converged); a real motion of a
+/// textured scene decorrelates it many times more than what is left after
+/// alignment (the pcb stack's breathing: 2.6–11, all converged).
+pub fn significant(identity_score: f64, score: f64, factor: f64) -> bool {
+    (1.0 - identity_score) > factor * (1.0 - score).max(1e-6)
 }
 
-/// [`significant`]'s factor.
-pub const SIGNIFICANCE: f64 = 1.5;
+/// [`significant`]'s factor for the estimation's pairs.
+pub const SIGNIFICANCE: f64 = 2.5;
+/// [`significant`]'s factor for the quick look, which only decides whether
+/// the estimation runs: lenient, so that no moving stack is missed.
+pub const QUICK_SIGNIFICANCE: f64 = 1.5;
 
 /// Neighbour planes of a focal stack differ by a few percent of scale, a
 /// degree of rotation and some tens of pixels at most; a fit far beyond

@@ -371,7 +371,7 @@ pub fn quick_shift_of(
                 .transform
                 .unreduced(reduction)
                 .max_corner_shift(width as f64, height as f64);
-            let moves = ecc::significant(fit.identity_score, fit.score);
+            let moves = ecc::significant(fit.identity_score, fit.score, ecc::QUICK_SIGNIFICANCE);
             log::debug!(
                 "alignment: quick look: {s:.3} px, correlation {:.5} -> {:.5}{}",
                 fit.identity_score,
@@ -552,7 +552,9 @@ pub fn estimate(
                 fit.score,
                 fit.converged,
                 None,
-                ecc::significant(fit.identity_score, fit.score),
+                // `auto` warps only for motion that a converged fit
+                // explains well.
+                fit.converged && ecc::significant(fit.identity_score, fit.score, ecc::SIGNIFICANCE),
             ),
             Some(Ok(_)) => (
                 Transform::IDENTITY,

@@ -62,18 +62,18 @@ pub fn run(args: DemoArgs) -> Result<()> {
         discovery: Default::default(),
         align: Default::default(),
         crop: false,
+        depth_filter: Default::default(),
+        depth_params: Default::default(),
+        fusion: Default::default(),
     };
     let done = stack_to_dir(&frames, out, &opts)?;
     let r = &done.result;
-    let swing = truth.swing_um as f32;
-    let color = io::colorize_depth(
-        r.width,
-        r.height,
-        &r.depth_um,
-        Some(&r.confidence),
-        (0.0, swing),
-    )?;
-    io::write_png(out.join("depth_color.png"), &color)?;
+    // The regularised depth in colour, untrusted pixels grey (`stack` wrote
+    // it as depth_color.png).
+    let color = allfocus::output::depth_color(r)?;
+    if r.trusted.is_empty() {
+        io::write_png(out.join(allfocus::output::DEPTH_COLOR_PNG), &color)?;
+    }
     let raw = &stack.frames[stack.frames.len() / 2];
     io::write_png(
         out.join("side_by_side.png"),

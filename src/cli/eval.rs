@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 
 use allfocus::eval::{evaluate, psnr, ssim, EvalReport};
 use allfocus::output::{
-    AIF_PNG, AIF_TIF, ALIGN_JSON, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
+    AIF_PNG, AIF_TIF, ALIGN_JSON, CONFIDENCE_TIF, DEPTH_RAW_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG,
+    MASK_PNG, SUMMARY_JSON,
 };
 use allfocus::sim::Truth;
 use allfocus::{io, Frame, Pixels, StackResult};
@@ -81,11 +82,28 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
         index,
         height_map,
         peak: Vec::new(),
-        depth_um: f32_map(DEPTH_TIF)?,
         confidence: f32_map(CONFIDENCE_TIF)?,
+        depth_um: Vec::new(),
         depth_regularized_um: Vec::new(),
         trusted: Vec::new(),
     };
+    let mut result = result;
+    // A regularised result: depth.tif is the regularised depth, the paper's
+    // is depth_raw.tif and the validity mask mask.png.
+    if dir.join(DEPTH_RAW_TIF).is_file() {
+        result.depth_um = f32_map(DEPTH_RAW_TIF)?;
+        result.depth_regularized_um = f32_map(DEPTH_TIF)?;
+        if dir.join(MASK_PNG).is_file() {
+            result.trusted = match io::read_image(dir.join(MASK_PNG))?.into_pixels() {
+                Pixels::Gray8(v) if v.len() == result.depth_um.len() => {
+                    v.into_iter().map(|m| m > 127).collect()
+                }
+                _ => bail!("{MASK_PNG} must be an 8-bit grey image of the result's size"),
+            };
+        }
+    } else {
+        result.depth_um = f32_map(DEPTH_TIF)?;
+    }
     Ok(result)
 }
 
@@ -194,4 +212,21 @@ pub fn print_report(r: &EvalReport) {
         d.confident_80_rmse_um,
         d.confident_50_rmse_um
     );
+    if let Some(raw) = &r.depth_raw {
+        say!(
+            "  the paper's per-pixel depth (depth_raw.tif): RMSE {:.3} µm, MAE {:.3} µm, {:.1} % within one plane",
+            raw.rmse_um,
+            raw.mae_um,
+            100.0 * raw.within_one_plane
+        );
+    }
+    if let (Some(t), Some(f)) = (&r.depth_trusted, r.trusted_fraction) {
+        say!(
+            "  over the validity mask ({:.1} % of the image, {} truth-mask pixels): RMSE {:.3} µm, {:.1} % within one plane",
+            100.0 * f,
+            t.pixels,
+            t.rmse_um,
+            100.0 * t.within_one_plane
+        );
+    }
 }

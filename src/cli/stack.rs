@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use allfocus::align::{self, AlignMode, AlignModel, AlignOptions};
+use allfocus::depth::{DepthFilter, DepthFilterParams};
 use allfocus::focus::FocusMeasure;
+use allfocus::fusion::{DepthGuidedFusion, Fusion};
 use allfocus::io::{DiscoverOptions, FrameSource};
 use allfocus::output::{self, WriteOptions};
 use allfocus::{
@@ -96,6 +98,22 @@ pub struct StackFlags {
     /// in summary.json and align.json; coordinates stay the reference's).
     #[arg(long)]
     pub crop: bool,
+    /// How depth.tif is regularised: edge-aware fills texture-less areas
+    /// from trusted neighbours along the AIF and keeps edges (depth_raw.tif,
+    /// mask.png and depth_color.png beside it); none writes the paper's
+    /// per-pixel depth as depth.tif.
+    #[arg(long, value_name = "FILTER", value_enum, default_value_t = DepthFilter::EdgeAware)]
+    pub depth_filter: DepthFilter,
+    /// Halo suppression of the depth filter: pixels whose AIF gradient is
+    /// under half the strongest within PX lend no weight (0 = off).
+    #[arg(long, value_name = "PX", default_value_t = DepthFilterParams::default().halo_radius_px)]
+    pub halo_radius: u32,
+    /// How the AIF is made: depth blends the two planes around the
+    /// regularised depth (a second pass over the frames); select is paper
+    /// A's per-pixel choice of the sharpest plane (exact between CPU and
+    /// GPU).
+    #[arg(long, value_name = "MODE", value_enum, default_value_t = Fusion::Depth)]
+    pub fusion: Fusion,
     /// The GPU adapter of --backend gpu and auto: one whose name holds NAME,
     /// case-insensitively (`allfocus info` lists them).
     #[arg(long, value_name = "NAME")]
@@ -124,6 +142,12 @@ impl StackFlags {
                 reference: self.align_reference,
             },
             crop: self.crop,
+            depth_filter: self.depth_filter,
+            depth_params: DepthFilterParams {
+                halo_radius_px: self.halo_radius,
+                ..Default::default()
+            },
+            fusion: self.fusion,
         }
     }
 }
@@ -143,6 +167,11 @@ pub struct StackOptions {
     pub align: AlignOptions,
     /// Writes only the rectangle every aligned plane covers.
     pub crop: bool,
+    /// How the depth is regularised, and with what.
+    pub depth_filter: DepthFilter,
+    pub depth_params: DepthFilterParams,
+    /// How the AIF is made.
+    pub fusion: Fusion,
 }
 
 /// What a successful run produced.
@@ -551,25 +580,19 @@ pub fn stack_to_dir_with(
         let mut again = (!keep)
             .then(|| FrameSource::open_with(inputs, &opts.discovery))
             .transpose()?;
-        let mut kept_iter = kept_frames.drain(..);
         let mut progress = pipeline.progress.then(|| Progress::new(n, "aligning"));
         let mut out = Frame::zeros(config.width, config.height, config.format)?;
         for (i, label) in labels.iter().enumerate() {
+            let decoded;
             let f = match again.as_mut() {
-                Some(src) => next_frame(src, label, &mut decode)?,
-                None => kept_iter.next().expect("every frame was kept"),
+                Some(src) => {
+                    decoded = next_frame(src, label, &mut decode)?;
+                    &decoded
+                }
+                None => &kept_frames[i],
             };
             let t = Instant::now();
-            let tables = align::warp::Tables::new(
-                &a.transform(plane_of(i)),
-                align::warp::WarpParams {
-                    width: config.width,
-                    height: config.height,
-                    src_width: f.width(),
-                    src_height: f.height(),
-                },
-            )?;
-            align::warp::warp_into(&f, &tables, &mut out).map_err(|e| frame_error(e, label))?;
+            warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
             align_time += t.elapsed();
             let t = Instant::now();
             stacker
@@ -579,9 +602,8 @@ pub fn stack_to_dir_with(
             progress.iter_mut().for_each(Progress::inc);
         }
     }
-    drop(kept_frames);
     let t = Instant::now();
-    let result = match kept {
+    let mut result = match kept {
         Some(mut result) => {
             stacker.finish_into(&mut result)?;
             result
@@ -589,6 +611,49 @@ pub fn stack_to_dir_with(
         None => stacker.finish()?,
     };
     compute += t.elapsed();
+
+    // The depth regularised, then the AIF made again from the planes around
+    // it (src/depth/mod.rs, src/fusion.rs).
+    let t = Instant::now();
+    if opts.depth_filter != DepthFilter::None {
+        result.regularize_depth(&opts.depth_params)?;
+    }
+    let depth_time = t.elapsed();
+    let mut fusion_time = Duration::ZERO;
+    if opts.fusion == Fusion::Depth {
+        let t = Instant::now();
+        let decode_before = decode;
+        let mut fusion = DepthGuidedFusion::new(&result, result.best_depth_um())?;
+        let mut again = (!keep)
+            .then(|| FrameSource::open_with(inputs, &opts.discovery))
+            .transpose()?;
+        let mut progress = pipeline.progress.then(|| Progress::new(n, "fusing"));
+        let mut out = Frame::zeros(config.width, config.height, config.format)?;
+        for (i, label) in labels.iter().enumerate() {
+            let decoded;
+            let f = match again.as_mut() {
+                Some(src) => {
+                    decoded = next_frame(src, label, &mut decode)?;
+                    &decoded
+                }
+                None => &kept_frames[i],
+            };
+            let f = match alignment.as_ref().filter(|_| warped) {
+                Some(a) => {
+                    warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
+                    &out
+                }
+                None => f,
+            };
+            fusion
+                .push(f, plane_of(i))
+                .map_err(|e| frame_error(e, label))?;
+            progress.iter_mut().for_each(Progress::inc);
+        }
+        result.aif = fusion.finish()?;
+        fusion_time = t.elapsed().saturating_sub(decode - decode_before);
+    }
+    drop(kept_frames);
     let crop = match (&alignment, opts.crop) {
         (Some(a), true) if warped => {
             let rect = a.common_rect;
@@ -624,6 +689,10 @@ pub fn stack_to_dir_with(
             swing_um,
             plane_um: config.plane_um(),
             descending: opts.descending,
+            depth_filter: opts.depth_filter,
+            depth_filter_params: (opts.depth_filter != DepthFilter::None)
+                .then_some(opts.depth_params),
+            fusion: opts.fusion,
         },
         alignment: AlignSummary {
             mode: opts.align.mode,
@@ -647,6 +716,8 @@ pub fn stack_to_dir_with(
             setup_s: setup.as_secs_f64(),
             decode_s: decode.as_secs_f64(),
             compute_s: compute.as_secs_f64(),
+            depth_s: depth_time.as_secs_f64(),
+            fusion_s: fusion_time.as_secs_f64(),
             encode_s: 0.0,
             total_s: start.elapsed().as_secs_f64(),
         },
@@ -686,6 +757,25 @@ pub fn stack_to_dir_with(
         files,
         engine: (stacker, source),
     })
+}
+
+/// Warps frame `f` of plane `plane` into the reference's geometry.
+fn warp_plane(
+    a: &align::Alignment,
+    plane: usize,
+    f: &Frame,
+    out: &mut Frame,
+) -> allfocus::Result<()> {
+    let tables = align::warp::Tables::new(
+        &a.transform(plane),
+        align::warp::WarpParams {
+            width: out.width(),
+            height: out.height(),
+            src_width: f.width(),
+            src_height: f.height(),
+        },
+    )?;
+    align::warp::warp_into(f, &tables, out)
 }
 
 /// The images of folder inputs that discovery left out.

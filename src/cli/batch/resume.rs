@@ -9,7 +9,8 @@ use serde_json::Value;
 use super::discover::StackSpec;
 use crate::cli::stack::StackOptions;
 use allfocus::output::{
-    AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_TIF, HEIGHT_PNG, INDEX_PNG, SUMMARY_JSON,
+    AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_COLOR_PNG, DEPTH_RAW_TIF, DEPTH_TIF, HEIGHT_PNG,
+    INDEX_PNG, MASK_PNG, SUMMARY_JSON,
 };
 
 /// What an earlier run recorded of a stack that is up to date.
@@ -37,7 +38,8 @@ pub fn up_to_date(spec: &StackSpec, out: &Path, opts: &StackOptions) -> Option<P
         && p["area_radius"].as_u64()? == u64::from(opts.focus.area_radius)
         && p["descending"].as_bool()? == opts.descending
         && p["swing_um"].as_f64()? as f32 == swing
-        && same_alignment(&v["alignment"], opts);
+        && same_alignment(&v["alignment"], opts)
+        && same_depth_and_fusion(p, opts);
     if !same {
         return None;
     }
@@ -79,6 +81,22 @@ fn same_alignment(a: &Value, opts: &StackOptions) -> bool {
         && a["crop_requested"].as_bool() == Some(opts.crop)
 }
 
+/// Whether the result was made with `opts`' depth filter (and its
+/// parameters) and fusion; results from before they existed were made with
+/// none and select.
+fn same_depth_and_fusion(p: &Value, opts: &StackOptions) -> bool {
+    let or = |key: &str, old: &str| p.get(key).cloned().unwrap_or_else(|| Value::from(old));
+    let params =
+        (opts.depth_filter != allfocus::depth::DepthFilter::None).then_some(opts.depth_params);
+    // Parsed, not compared as JSON: an f32 written and read back as f64
+    // is the same value only once parsed into f32 again.
+    let recorded: Option<Option<allfocus::depth::DepthFilterParams>> =
+        serde_json::from_value(p.get("depth_filter_params").cloned().unwrap_or(Value::Null)).ok();
+    serde_json::to_value(opts.depth_filter).ok() == Some(or("depth_filter", "none"))
+        && serde_json::to_value(opts.fusion).ok() == Some(or("fusion", "select"))
+        && recorded == Some(params)
+}
+
 /// Removes the `NAME.tmp` files a killed run may have left in `out`.
 pub fn remove_stale_temps(out: &Path) {
     for name in [
@@ -88,6 +106,9 @@ pub fn remove_stale_temps(out: &Path) {
         INDEX_PNG,
         DEPTH_TIF,
         CONFIDENCE_TIF,
+        DEPTH_RAW_TIF,
+        MASK_PNG,
+        DEPTH_COLOR_PNG,
         SUMMARY_JSON,
     ] {
         let tmp = tmp_path(&out.join(name));
