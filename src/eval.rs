@@ -14,6 +14,12 @@
 //!   most confident 50 % and 80 % of the mask pixels, which shows whether the
 //!   confidence map ranks errors. With an empty mask the depth figures are
 //!   NaN (`null` in JSON).
+//! - Halos at depth edges ([`halo`]): the width and the contrast loss of an
+//!   AIF's error band beside a near object's edge.
+
+pub mod halo;
+
+pub use halo::{halo_for_truth, halo_scores, HaloScores};
 
 use crate::error::{Error, Result};
 use crate::frame::Frame;

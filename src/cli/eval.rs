@@ -1,12 +1,14 @@
 //! `allfocus eval`: scores a stack result folder (`allfocus stack --out`)
-//! against the ground truth of a simulated stack (`allfocus simulate --out`).
+//! against the ground truth of a simulated stack (`allfocus simulate --out`),
+//! with the halo at depth edges (`halo`, see `allfocus::eval::halo`) when the
+//! truth has them (the occlusion scene).
 
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use allfocus::eval::{evaluate, psnr, ssim, EvalReport};
+use allfocus::eval::{evaluate, halo_for_truth, psnr, ssim, EvalReport, HaloScores};
 use allfocus::sim::Truth;
-use allfocus::{io, Frame, Pixels, StackResult};
+use allfocus::{io, Frame, PixelFormat, Pixels, StackResult};
 use anyhow::{bail, Context, Result};
 
 #[derive(Debug, clap::Args)]
@@ -17,7 +19,9 @@ pub struct EvalArgs {
     /// The folder `allfocus stack` wrote.
     #[arg(long, value_name = "DIR", required_unless_present = "aif")]
     pub result: Option<PathBuf>,
-    /// Scores only an AIF image made by another tool (PSNR and SSIM).
+    /// Scores only an AIF image made by another tool (PSNR and SSIM, and the
+    /// halo where the truth has depth edges; a colour image of a grey stack
+    /// is scored by its luma).
     #[arg(long, value_name = "IMAGE", conflicts_with = "result")]
     pub aif: Option<PathBuf>,
     /// Prints one JSON object on stdout.
@@ -87,22 +91,34 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
 pub fn run(args: EvalArgs) -> Result<()> {
     let truth = Truth::load(&args.truth)?;
     if let Some(path) = &args.aif {
-        let image = io::read_image(path)?;
+        let mut image = io::read_image(path)?;
+        if matches!(image.pixels(), Pixels::Rgb8(_)) && truth.format() == PixelFormat::Gray8 {
+            // Another tool's colour output of a grey stack: its luma.
+            let v = image.view();
+            let n = image.width() as usize * image.height() as usize;
+            let luma = (0..n).map(|i| v.focus_value(i) as u8).collect();
+            image = Frame::gray8(image.width(), image.height(), luma)?;
+        }
         let max = truth.max_value() as f64;
         let (psnr_db, ssim) = (
             psnr(&image, &truth.aif, max)?,
             ssim(&image, &truth.aif, max)?,
         );
+        let halo = halo_for_truth(&truth, &image)?;
         if args.json {
-            say!(
-                "{}",
-                serde_json::json!({ "aif": { "psnr_db": psnr_db, "ssim": ssim } })
-            );
+            let mut value = serde_json::json!({ "aif": { "psnr_db": psnr_db, "ssim": ssim } });
+            if let (Some(h), Some(map)) = (&halo, value.as_object_mut()) {
+                map.insert("halo".into(), serde_json::to_value(h)?);
+            }
+            say!("{value}");
         } else {
             say!(
                 "  AIF   PSNR {psnr_db:.2} dB, SSIM {ssim:.4} ({})",
                 path.display()
             );
+            if let Some(h) = &halo {
+                print_halo(h);
+            }
         }
         return Ok(());
     }
@@ -113,10 +129,16 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let result = load_result(dir)?;
     let report = evaluate(&truth, &result)?;
     let alignment = score_alignment(&truth, dir)?;
+    let halo = halo_for_truth(&truth, &result.aif)?;
     if args.json {
         let mut value = serde_json::to_value(report)?;
-        if let (Some(a), Some(map)) = (&alignment, value.as_object_mut()) {
-            map.insert("alignment".into(), serde_json::to_value(a)?);
+        if let Some(map) = value.as_object_mut() {
+            if let Some(a) = &alignment {
+                map.insert("alignment".into(), serde_json::to_value(a)?);
+            }
+            if let Some(h) = &halo {
+                map.insert("halo".into(), serde_json::to_value(h)?);
+            }
         }
         say!("{}", serde_json::to_string_pretty(&value)?);
     } else {
@@ -129,8 +151,22 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 a.per_plane_px.len()
             );
         }
+        if let Some(h) = &halo {
+            print_halo(h);
+        }
     }
     Ok(())
+}
+
+/// The halo at the truth's depth edges, one line.
+fn print_halo(h: &HaloScores) {
+    say!(
+        "  halo  width {} px, contrast loss {:.1} % (1-10 px), PSNR {:.2} dB at 1-10 px, {:.2} dB at 30-40 px",
+        h.halo_width_px,
+        100.0 * h.contrast_loss,
+        h.near_psnr_db,
+        h.far_psnr_db
+    );
 }
 
 /// The alignment's corner error, when the truth knows the frames' motion

@@ -9,7 +9,8 @@ use anyhow::{bail, Context, Result};
 
 #[derive(Debug, clap::Args)]
 pub struct SimulateArgs {
-    /// surface, microhand, spheres or needles (paper A's layout).
+    /// surface, microhand, spheres, needles (paper A's layout) or occlusion
+    /// (a near plate over a flat specimen: the halo test).
     #[arg(long, default_value = "surface")]
     pub scene: Scene,
     #[arg(long, default_value_t = 1)]

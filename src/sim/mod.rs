@@ -52,7 +52,7 @@ use rayon::prelude::*;
 pub use camera::Camera;
 pub use optics::Optics;
 pub use sweep::{Direction, Motion};
-pub use truth::{GlassTruth, SphereTruth, SurfaceTruth, Truth};
+pub use truth::{GlassTruth, OccluderTruth, SphereTruth, SurfaceTruth, Truth};
 
 use crate::error::{Error, Result};
 use crate::frame::{Frame, PixelFormat};
@@ -75,14 +75,20 @@ pub enum Scene {
     /// Paper A: two needles from the right, tips at the left, 100–200 µm
     /// apart in z (use a SWING that reaches both, see [`SimConfig::for_scene`]).
     Needles,
+    /// A flat textured specimen at 20 % of the sweep under a near, mostly
+    /// opaque textured plate at 75 % (transmission 0.15–0.5) covering
+    /// `x < 0.45·W` and a disc: the halo test scene (depth edges whose near
+    /// side's blur spreads over the sharp far side).
+    Occlusion,
 }
 
 impl Scene {
-    pub const ALL: [Scene; 4] = [
+    pub const ALL: [Scene; 5] = [
         Scene::Surface,
         Scene::Microhand,
         Scene::Spheres,
         Scene::Needles,
+        Scene::Occlusion,
     ];
 
     pub fn name(self) -> &'static str {
@@ -91,6 +97,7 @@ impl Scene {
             Scene::Microhand => "microhand",
             Scene::Spheres => "spheres",
             Scene::Needles => "needles",
+            Scene::Occlusion => "occlusion",
         }
     }
 }
@@ -103,7 +110,7 @@ impl FromStr for Scene {
             .find(|k| k.name().eq_ignore_ascii_case(s))
             .ok_or_else(|| {
                 Error::InvalidParameter(format!(
-                    "unknown scene {s:?} (surface, microhand, spheres, needles)"
+                    "unknown scene {s:?} (surface, microhand, spheres, needles, occlusion)"
                 ))
             })
     }
@@ -447,7 +454,7 @@ pub fn render_model(cfg: &SimConfig, model: &scene::SceneModel) -> Result<SimSta
     let aif = cfg
         .camera
         .expose(&img, cfg.width, cfg.height, cfg.bit_depth, None)?;
-    let (depth_um, depth_mask) = truth_depth(&truth_layers, &grid, z_top);
+    let (depth_um, depth_mask) = truth_depth(&model.objects, &truth_layers, &grid, z_top);
     let truth = make_truth(cfg, &sweep, model, aif, depth_um, depth_mask);
     Ok(SimStack {
         config: cfg.clone(),
@@ -458,12 +465,20 @@ pub fn render_model(cfg: &SimConfig, model: &scene::SceneModel) -> Result<SimSta
 
 /// Depth of the object surface at each pixel (the last object drawn where
 /// several overlap, NaN where none), and the mask where it is defined: one
-/// object covering at least half the pixel, at a depth in `[0, z_top]`.
-fn truth_depth(layers: &[Layer], grid: &Grid, z_top: f64) -> (Vec<f32>, Vec<bool>) {
+/// object covering at least half the pixel, at a depth in `[0, z_top]`. An
+/// occluding object ([`Object::occludes`]) hides what was drawn before it:
+/// where it covers, it alone counts.
+fn truth_depth(
+    objects: &[Object],
+    layers: &[Layer],
+    grid: &Grid,
+    z_top: f64,
+) -> (Vec<f32>, Vec<bool>) {
     let n = grid.width * grid.height;
     let mut depth = vec![f32::NAN; n];
     let mut count = vec![0u8; n];
-    for l in layers {
+    for (o, l) in objects.iter().zip(layers) {
+        let occludes = o.occludes();
         let r = l.rect;
         for j in 0..r.h {
             for i in 0..r.w {
@@ -471,7 +486,11 @@ fn truth_depth(layers: &[Layer], grid: &Grid, z_top: f64) -> (Vec<f32>, Vec<bool
                 if l.cover[k] >= 0.5 {
                     let p = (r.y0 + j) * grid.width + r.x0 + i;
                     depth[p] = l.z[k];
-                    count[p] = count[p].saturating_add(1);
+                    count[p] = if occludes {
+                        1
+                    } else {
+                        count[p].saturating_add(1)
+                    };
                 }
             }
         }
@@ -496,6 +515,7 @@ fn make_truth(
     let mut fingers = Vec::new();
     let mut pipette = None;
     let mut spheres = Vec::new();
+    let mut occluder = None;
     for o in &model.objects {
         match o {
             Object::Glass(g) => {
@@ -519,6 +539,14 @@ fn make_truth(
                 velocity_um_s: s.velocity_um_s,
             }),
             Object::Surface(_) => {}
+            Object::Plate(p) => {
+                occluder = Some(truth::OccluderTruth {
+                    z_um: p.z_um(),
+                    edge_x_um: p.edge_x_um,
+                    disc_centre_um: p.disc_centre_um,
+                    disc_radius_um: p.disc_radius_um,
+                })
+            }
         }
     }
     Truth {
@@ -547,6 +575,7 @@ fn make_truth(
         fingers,
         pipette,
         spheres,
+        occluder,
         mask_pixels: depth_mask.iter().filter(|&&m| m).count(),
         aif,
         depth_um,

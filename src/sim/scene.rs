@@ -25,6 +25,9 @@
 //! - Microspheres (§3.2): transparent balls resting on the glass plate, dark
 //!   rim, bright centre; the whole disc is drawn at the centre's z, the plane
 //!   of its outermost contour (the assumption of Contour-Depth Averaging).
+//! - Plate (the occlusion scene): a flat textured plane like the specimen's
+//!   but mostly opaque (transmission 0.15–0.5), cut to a half-plane and a
+//!   disc; where it covers a pixel the truth depth is the plate's.
 //! - Background: a smooth illumination field (vignetting, flat-field drift)
 //!   with no depth.
 //!
@@ -32,7 +35,9 @@
 //! tips UP, inclined toward each other, a microsphere beside them); `Needles`
 //! is paper A's §III.D (two needles entering from the right, tips at their
 //! LEFT ends, the upper one both higher in the image and 100–200 µm higher in
-//! z than the lower one).
+//! z than the lower one); `Occlusion` is a flat specimen at 20 % of the
+//! sweep under the plate at 75 %, covering `x < 0.45·W` and a disc right of
+//! it.
 
 use super::optics::Rect;
 use super::rng::{hash, unit_f32, Rng};
@@ -141,6 +146,9 @@ fn fbm(seed: u64, x: f64, y: f64, lambda0: f64, octaves: u32) -> f32 {
 pub struct Surface {
     seed: u64,
     contrast: f32,
+    /// Transmission of the clearest texture (1 for a specimen; below 1 for
+    /// a mostly opaque plate).
+    gain: f32,
     tilt: [f64; 2],
     curvature: f64,
     bumps: f64,
@@ -164,6 +172,7 @@ impl Surface {
         let mut s = Surface {
             seed: rng.next_u64(),
             contrast: 0.6,
+            gain: 1.0,
             tilt: [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)],
             curvature: rng.range(-1.0, 1.0),
             bumps: rng.range(0.1, 0.5),
@@ -175,13 +184,7 @@ impl Surface {
             z_min_um: 0.0,
             z_max_um: 0.0,
         };
-        // Small dark particles (debris, organelles): sharp edges at all scales.
-        let count = ((wu * hu) / (40.0 * 40.0)).round() as usize;
-        for _ in 0..count {
-            let c = [rng.range(0.0, wu), rng.range(0.0, hu)];
-            s.particles
-                .push((c, rng.range(1.0, 6.0), rng.range(0.2, 0.5) as f32));
-        }
+        s.particles = particles(rng, wu, hu);
         // Map the raw shape's range over the pixel grid onto the chosen one.
         let span = (z_hi - z_lo).max(0.0);
         let range = span * rng.range(0.5, 0.9);
@@ -202,6 +205,32 @@ impl Surface {
         s.z_min_um = lo;
         s.z_max_um = lo + if mx > mn { range } else { 0.0 };
         s
+    }
+
+    /// A flat textured plane at `z_um`: the same texture and particles as
+    /// [`Surface::random`]'s, its clearest transmission `gain` and its
+    /// texture's depth of modulation `contrast` (`T = gain·(1 − contrast·u)`,
+    /// u ∈ [0, 1] the texture).
+    fn flat(rng: &mut Rng, grid: &Grid, z_um: f64, gain: f32, contrast: f32) -> Self {
+        let (wu, hu) = (
+            grid.width as f64 * grid.um_per_px,
+            grid.height as f64 * grid.um_per_px,
+        );
+        Surface {
+            seed: rng.next_u64(),
+            contrast,
+            gain,
+            tilt: [0.0; 2],
+            curvature: 0.0,
+            bumps: 0.0,
+            centre: [wu / 2.0, hu / 2.0],
+            half: wu.min(hu) / 2.0,
+            z_scale: 0.0,
+            z_offset: z_um,
+            particles: particles(rng, wu, hu),
+            z_min_um: z_um,
+            z_max_um: z_um,
+        }
     }
 
     fn raw(&self, x: f64, y: f64) -> f64 {
@@ -225,7 +254,7 @@ impl Surface {
         // often clipped texture would leave flat, focus-less patches.
         let t = fbm(self.seed, x, y, 1.6, 6);
         let u = (0.5 + 0.2 * t).clamp(0.0, 1.0);
-        1.0 - self.contrast * u
+        self.gain * (1.0 - self.contrast * u)
     }
 
     fn rasterise(&self, grid: &Grid) -> Layer {
@@ -252,6 +281,67 @@ impl Surface {
                         layer.m[k] = t - 1.0;
                     }
                 }
+            }
+        }
+        layer
+    }
+}
+
+/// Small dark particles (debris, organelles) scattered over a `wu`×`hu` µm
+/// field, one per 40×40 µm: centre, radius (µm) and darkness. Sharp edges at
+/// all scales.
+fn particles(rng: &mut Rng, wu: f64, hu: f64) -> Vec<([f64; 2], f64, f32)> {
+    let count = ((wu * hu) / (40.0 * 40.0)).round() as usize;
+    (0..count)
+        .map(|_| {
+            let c = [rng.range(0.0, wu), rng.range(0.0, hu)];
+            (c, rng.range(1.0, 6.0), rng.range(0.2, 0.5) as f32)
+        })
+        .collect()
+}
+
+/// A near, mostly opaque plate over part of the field (the occlusion scene):
+/// a flat textured [`Surface`] cut to the union of the half-plane
+/// `x < edge_x_um` (a straight edge) and a disc (a curved one).
+#[derive(Debug, Clone)]
+pub struct Plate {
+    pub texture: Surface,
+    pub edge_x_um: f64,
+    pub disc_centre_um: [f64; 2],
+    pub disc_radius_um: f64,
+}
+
+impl Plate {
+    /// z of the plate, µm.
+    pub fn z_um(&self) -> f64 {
+        self.texture.z_min_um
+    }
+
+    /// Whether (x, y) µm lies on the plate.
+    fn covers(&self, x: f64, y: f64) -> bool {
+        let (dx, dy) = (x - self.disc_centre_um[0], y - self.disc_centre_um[1]);
+        x < self.edge_x_um || dx * dx + dy * dy <= self.disc_radius_um * self.disc_radius_um
+    }
+
+    /// The texture's layer, its modulation and coverage weighted by the
+    /// fraction of each pixel on the plate (4×4 supersampling).
+    fn rasterise(&self, grid: &Grid) -> Layer {
+        let mut layer = self.texture.rasterise(grid);
+        let upp = grid.um_per_px;
+        for j in 0..grid.height {
+            for i in 0..grid.width {
+                let mut n = 0;
+                for sy in 0..SS {
+                    for sx in 0..SS {
+                        let x = (i as f64 + (sx as f64 + 0.5) / SS as f64) * upp;
+                        let y = (j as f64 + (sy as f64 + 0.5) / SS as f64) * upp;
+                        n += self.covers(x, y) as usize;
+                    }
+                }
+                let cov = n as f32 / (SS * SS) as f32;
+                let k = j * grid.width + i;
+                layer.m[k] *= cov;
+                layer.cover[k] = cov;
             }
         }
         layer
@@ -463,12 +553,13 @@ pub enum Object {
     Surface(Surface),
     Glass(Glass),
     Sphere(Sphere),
+    Plate(Plate),
 }
 
 impl Object {
     pub fn velocity_um_s(&self) -> [f64; 3] {
         match self {
-            Object::Surface(_) => [0.0; 3],
+            Object::Surface(_) | Object::Plate(_) => [0.0; 3],
             Object::Glass(g) => g.velocity_um_s,
             Object::Sphere(s) => s.velocity_um_s,
         }
@@ -486,7 +577,14 @@ impl Object {
             Object::Surface(s) => s.rasterise(grid),
             Object::Glass(g) => g.rasterise(grid, off),
             Object::Sphere(s) => s.rasterise(grid, off),
+            Object::Plate(p) => p.rasterise(grid),
         }
+    }
+
+    /// Whether the truth depth takes this object alone where it covers a
+    /// pixel, whatever lies behind (a mostly opaque plate).
+    pub fn occludes(&self) -> bool {
+        matches!(self, Object::Plate(_))
     }
 }
 
@@ -722,6 +820,21 @@ pub fn build(cfg: &SimConfig, grid: &Grid, z_top: f64) -> SceneModel {
             }
             objects.push(Object::Glass(lower));
             objects.push(Object::Glass(upper));
+        }
+        Scene::Occlusion => {
+            // A flat specimen low in the sweep and a near, mostly opaque
+            // textured plate high in it, with a straight edge and a curved
+            // one: frames focused on the specimen show the plate's blur
+            // spread over it (the halo test of docs/accuracy.md).
+            let back = Surface::flat(&mut rng, grid, 0.2 * z_top, 1.0, 0.6);
+            objects.push(Object::Surface(back));
+            let texture = Surface::flat(&mut rng, grid, 0.75 * z_top, 0.5, 0.7);
+            objects.push(Object::Plate(Plate {
+                texture,
+                edge_x_um: 0.45 * wu,
+                disc_centre_um: [0.73 * wu, 0.62 * hu],
+                disc_radius_um: 0.13 * fov,
+            }));
         }
     }
     if cfg.pipette {

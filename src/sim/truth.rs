@@ -59,6 +59,16 @@ pub struct SurfaceTruth {
     pub z_max_um: f64,
 }
 
+/// The occlusion scene's near plate: the half-plane `x < edge_x_um` and a
+/// disc, at `z_um` (µm).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OccluderTruth {
+    pub z_um: f64,
+    pub edge_x_um: f64,
+    pub disc_centre_um: [f64; 2],
+    pub disc_radius_um: f64,
+}
+
 /// Everything known about a simulated stack. Serialises (without the three
 /// images) to `truth.json`; [`Truth::load`] reads the images back too.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -94,6 +104,9 @@ pub struct Truth {
     pub fingers: Vec<GlassTruth>,
     pub pipette: Option<GlassTruth>,
     pub spheres: Vec<SphereTruth>,
+    /// The occlusion scene's near plate (absent for the other scenes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub occluder: Option<OccluderTruth>,
     /// Pixels where `depth_mask` is set.
     pub mask_pixels: usize,
     /// The all-in-focus image, noise-free, in the frames' format.
