@@ -24,25 +24,25 @@ sim="$work/sim-occlusion-$seed"
   --size "$size" --out "$sim" >/dev/null
 frames=("$sim"/frame_*.png)
 
-row() { # row NAME IMAGE
-  $bin eval --truth "$sim" --aif "$2" --json | python3 -c '
+read -r -d '' table_row <<'PY' || true
 import json, sys
-name = sys.argv[1]
-r = json.load(sys.stdin)
-f = lambda v: "inf" if v is None else f"{v:.2f}"
+name, r = sys.argv[1], json.load(sys.stdin)
+f = lambda v: "inf" if v is None else "%.2f" % v
 h = r.get("halo")
-if h is None:
-    print(f"| {name} | - | - | - | - | {f(r[\"aif\"][\"psnr_db\"])} |")
-else:
-    print(f"| {name} | {h[\"halo_width_px\"]} | {100 * h[\"contrast_loss\"]:.1f} % | "
-          f"{f(h[\"near_psnr_db\"])} | {f(h[\"far_psnr_db\"])} | {f(r[\"aif\"][\"psnr_db\"])} |")
-' "$1"
+cells = ["-"] * 5 if h is None else [
+    str(h["halo_width_px"]), "%.1f %%" % (100 * h["contrast_loss"]),
+    "%.1f %%" % (100 * h["far_contrast_loss"]),
+    f(h["near_psnr_db"]), f(h["far_psnr_db"])]
+print("| " + " | ".join([name] + cells + [f(r["aif"]["psnr_db"])]) + " |")
+PY
+row() { # row NAME IMAGE
+  $bin eval --truth "$sim" --aif "$2" --json | python3 -c "$table_row" "$1"
 }
 
 echo "occlusion scene, seed $seed, ${#frames[@]} frames of $size ($sim)"
 echo
-echo "| tool | halo width px | contrast loss (1-10 px) | near PSNR dB (1-10 px) | far PSNR dB (30-40 px) | AIF PSNR dB |"
-echo "|---|---|---|---|---|---|"
+echo "| tool | halo width px | contrast loss (1-10 px) | contrast loss (30-40 px) | near PSNR dB (1-10 px) | far PSNR dB (30-40 px) | AIF PSNR dB |"
+echo "|---|---|---|---|---|---|---|"
 row "truth AIF" "$sim/truth_aif.png"
 rm -rf "$work/af-default"
 $bin stack "$sim" --out "$work/af-default" >/dev/null

@@ -476,3 +476,57 @@ fn report_surface_512() {
         );
     }
 }
+
+/// The occlusion scene: the plate's depth where it covers, the specimen's
+/// elsewhere, every pixel in the mask; in a frame focused on the specimen
+/// the plate's blur darkens the specimen beside its edge (a halo the truth
+/// AIF lacks), and the halo metric finds that edge; the truth AIF has none.
+#[test]
+fn occlusion_plate_blur_spreads_over_the_specimen() {
+    let cfg = SimConfig {
+        width: 160,
+        height: 128,
+        noise: false,
+        ..small(Scene::Occlusion, 2)
+    };
+    let s = sim::render(&cfg).unwrap();
+    let t = &s.truth;
+    let occ = t.occluder.clone().expect("the occluder's truth");
+    let back = t.surface.clone().unwrap().z_min_um;
+    assert!(occ.z_um > back + 10.0 * t.plane_um);
+    assert_eq!(t.mask_pixels, 160 * 128);
+    let w = 160usize;
+    let px = |x: usize| (x as f64 + 0.5) * t.um_per_px;
+    let edge = (occ.edge_x_um / t.um_per_px) as usize;
+    let row = 10 * w; // y = 10 is far from the disc
+    assert_eq!(t.depth_um[row + edge - 2], occ.z_um as f32);
+    assert_eq!(t.depth_um[row + edge + 2], back as f32);
+    assert!(px(edge - 2) < occ.edge_x_um && px(edge + 2) > occ.edge_x_um);
+    // The frame nearest the specimen's depth, against the truth AIF, over
+    // a strip 2..=6 px right of the edge: darker (the plate's blur).
+    let k = (back / t.plane_um).round() as usize;
+    let i = t.plane_index.iter().position(|&p| p == k).unwrap();
+    let mean = |f: &Frame| {
+        let v = gray8(f);
+        let (mut s, mut n) = (0.0, 0);
+        for y in 0..128 {
+            for x in edge + 2..=edge + 6 {
+                s += v[y * w + x] as f64;
+                n += 1;
+            }
+        }
+        s / n as f64
+    };
+    assert!(
+        mean(&s.frames[i]) < 0.9 * mean(&t.aif),
+        "frame {} vs truth {}",
+        mean(&s.frames[i]),
+        mean(&t.aif)
+    );
+    let exact = allfocus::eval::halo_for_truth(t, &t.aif).unwrap().unwrap();
+    assert_eq!(exact.halo_width_px, 0);
+    let frame = allfocus::eval::halo_for_truth(t, &s.frames[i])
+        .unwrap()
+        .unwrap();
+    assert!(frame.halo_width_px >= 3, "{frame:?}");
+}

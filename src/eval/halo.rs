@@ -18,7 +18,9 @@
 //! - `contrast_loss`: 1 − std(high-pass of the AIF) / std(high-pass of the
 //!   truth AIF) over the near band 1..=10 px, the high-pass being a pixel
 //!   minus its 3×3 mean (edges clamped): 0 when the detail is all there, 1
-//!   when it is washed out, negative when the AIF adds structure;
+//!   when it is washed out, negative when the AIF adds structure (noise
+//!   counts: `far_contrast_loss`, the same over the far field, is the
+//!   reference);
 //! - `near_psnr_db` / `far_psnr_db`: PSNR over the near band and over the far
 //!   field 30..=40 px (peak `max_value`, `INFINITY` — JSON `null` — when exact).
 //!
@@ -46,6 +48,9 @@ pub struct HaloScores {
     pub halo_width_px: u32,
     /// 1 − std(AIF high-pass) / std(truth high-pass) over the near band.
     pub contrast_loss: f64,
+    /// The same over the far field (30..=40 px): what noise or denoising
+    /// alone makes of the ratio, the reference for `contrast_loss`.
+    pub far_contrast_loss: f64,
     /// PSNR over the near band (1..=10 px), dB.
     pub near_psnr_db: f64,
     /// PSNR over the far field (30..=40 px), dB.
@@ -175,16 +180,19 @@ pub fn halo_scores(
             _ => 10.0 * (max_value * max_value * n as f64 / se).log10(),
         }
     };
-    let near: Vec<usize> = (0..w * h)
-        .filter(|&i| in_band(bin[i], NEAR_BAND_PX))
-        .collect();
-    let (sa, st) = (
-        high_pass_std(&a, w, h, &near),
-        high_pass_std(&t, w, h, &near),
-    );
+    let loss = |r: (usize, usize)| {
+        let at: Vec<usize> = (0..w * h).filter(|&i| in_band(bin[i], r)).collect();
+        let (sa, st) = (high_pass_std(&a, w, h, &at), high_pass_std(&t, w, h, &at));
+        if st > 0.0 {
+            1.0 - sa / st
+        } else {
+            f64::NAN
+        }
+    };
     Ok(HaloScores {
         halo_width_px: if far_pixels == 0 { 0 } else { halo_width_px },
-        contrast_loss: if st > 0.0 { 1.0 - sa / st } else { f64::NAN },
+        contrast_loss: loss(NEAR_BAND_PX),
+        far_contrast_loss: loss(FAR_BAND_PX),
         near_psnr_db: psnr_over(NEAR_BAND_PX),
         far_psnr_db: psnr_over(FAR_BAND_PX),
         far_error,
@@ -362,7 +370,7 @@ mod tests {
         let t = frame(w, h, texture);
         let s = halo_scores(&t, &t, &half_plane(w, h), 1.0, 255.0).unwrap();
         assert_eq!(s.halo_width_px, 0);
-        assert_eq!(s.contrast_loss, 0.0);
+        assert_eq!((s.contrast_loss, s.far_contrast_loss), (0.0, 0.0));
         assert_eq!(s.near_psnr_db, f64::INFINITY);
         assert_eq!(s.far_psnr_db, f64::INFINITY);
         // The background side only: x in 40..=49 is the near band.
@@ -393,6 +401,7 @@ mod tests {
             s.halo_width_px
         );
         assert!(s.contrast_loss > 0.3, "loss {}", s.contrast_loss);
+        assert_eq!(s.far_contrast_loss, 0.0);
         assert!(s.near_psnr_db.is_finite() && s.far_psnr_db == f64::INFINITY);
         assert!(s.error_profile[..8].iter().all(|&e| e > 5.0));
         assert!(s.error_profile[8..].iter().all(|&e| e == 0.0));
