@@ -20,7 +20,7 @@ use allfocus::locate::{overlay, Geometry, Tip};
 use allfocus::{Backend, FocusParams, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
 
-use allfocus::output::{AIF_PNG, AIF_TIF, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
+use allfocus::output::{AIF_PNG, AIF_TIF, DEPTH_RAW_TIF, DEPTH_TIF, HEIGHT_PNG, SUMMARY_JSON};
 
 use super::stack::simulated_stack;
 
@@ -110,7 +110,15 @@ fn load_result_folder(dir: &Path, args: &LocateArgs) -> Result<Sweep> {
             dir.join(HEIGHT_PNG).display()
         );
     };
-    let (w, h, depth_um) = allfocus::io::read_tiff_f32(dir.join(DEPTH_TIF))?;
+    // The paper's per-pixel depth, which LTPM and Contour-Depth Averaging
+    // were measured with (docs/accuracy.md): depth_raw.tif when depth.tif
+    // is the regularised one.
+    let depth_file = [DEPTH_RAW_TIF, DEPTH_TIF]
+        .iter()
+        .map(|n| dir.join(n))
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| dir.join(DEPTH_TIF));
+    let (w, h, depth_um) = allfocus::io::read_tiff_f32(depth_file)?;
     if (w, h) != (aif.width(), aif.height()) || height_map.len() != depth_um.len() {
         bail!("aif, height and depth in {} differ in size", dir.display());
     }

@@ -28,6 +28,10 @@ use allfocus::output::{AlignSummary, Parameters, PlaneFile, Timings};
 /// Frames up to this size are kept between the alignment's two passes; larger
 /// ones are decoded again (their reduced planes stay at most 1 MB each).
 const KEEP_FRAME_BYTES: usize = 1 << 20;
+/// With `--fusion depth`, a sweep's frames are kept for the fusion's second
+/// pass while all of them together take at most this; a larger sweep is
+/// decoded (and warped) again, so that memory stays flat in N.
+const KEEP_SWEEP_BYTES: usize = 256 << 20;
 
 fn frame_bytes(f: &Frame) -> usize {
     f.width() as usize * f.height() as usize * f.format().bytes_per_pixel()
@@ -438,7 +442,9 @@ pub fn stack_to_dir_with(
     let mut speculate = true;
     let reduction = align::reduction_for(config.width, config.height);
     let quick_reduction = align::quick_reduction_for(config.width, config.height);
-    let keep = estimating && frame_bytes(&first) <= KEEP_FRAME_BYTES;
+    let keep = (estimating && frame_bytes(&first) <= KEEP_FRAME_BYTES)
+        || (opts.fusion == Fusion::Depth
+            && n.saturating_mul(frame_bytes(&first)) <= KEEP_SWEEP_BYTES);
     let mut reduced = Vec::new();
     let mut quick = Vec::new();
     let mut kept_frames = Vec::new();
@@ -599,6 +605,11 @@ pub fn stack_to_dir_with(
                 .push(&out, plane_of(i))
                 .map_err(|e| frame_error(e, label))?;
             compute += t.elapsed();
+            if keep {
+                // The kept frame becomes the warped one, for the fusion;
+                // its buffer takes the next warp.
+                std::mem::swap(&mut kept_frames[i], &mut out);
+            }
             progress.iter_mut().for_each(Progress::inc);
         }
     }
@@ -638,7 +649,8 @@ pub fn stack_to_dir_with(
                 }
                 None => &kept_frames[i],
             };
-            let f = match alignment.as_ref().filter(|_| warped) {
+            // Kept frames were warped in place by the warp pass.
+            let f = match alignment.as_ref().filter(|_| warped && !keep) {
                 Some(a) => {
                     warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
                     &out

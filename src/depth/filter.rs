@@ -64,15 +64,15 @@ pub fn regularize(result: &StackResult, params: &DepthFilterParams) -> Result<Re
         .zip(&weights)
         .map(|(&d, &wt)| if d.is_finite() { wt } else { 0.0 })
         .collect();
-    let guide = Guide::of(&result.aif, params);
+    let guide = Guide::of(&result.aif);
+    let scale = params.sigma_space_px / params.sigma_range / result.aif.format().max_value() as f32;
     for i in 0..params.iterations {
-        let ln_a = feedback_log(params, i);
-        filter_rows(&mut num, &mut den, &guide.across, w, ln_a);
-        let mut num_t = transpose(&num, w, h);
-        let mut den_t = transpose(&den, w, h);
-        filter_rows(&mut num_t, &mut den_t, &guide.down, h, ln_a);
-        num = transpose(&num_t, h, w);
-        den = transpose(&den_t, h, w);
+        let feedback = guide.feedback_table(scale, feedback_log(params, i));
+        filter_rows(&mut num, &mut den, &guide.across, w, &feedback);
+        rayon::join(
+            || filter_columns(&mut num, &guide.down, w, &feedback),
+            || filter_columns(&mut den, &guide.down, w, &feedback),
+        );
     }
     let plane_um = result.swing_um / result.planes.max(1) as f32;
     let tolerance = params.trust_tolerance_planes * plane_um;
@@ -115,91 +115,130 @@ fn feedback_log(params: &DepthFilterParams, i: u32) -> f32 {
     (-(2f64.sqrt()) / sigma_h) as f32
 }
 
-/// The domain transform's step between neighbours, `1 + σs/σr·Σ_c|ΔI_c|`
-/// (Gastal & Oliveira Eq. 11, L1 over the channels), along the rows
-/// (`across[y·w + x]`: from x−1 to x) and down the columns, stored
-/// transposed (`down[x·h + y]`: from y−1 to y). Element 0 of each line is
-/// unused.
+/// The guide's differences between neighbours, `Σ_c|ΔI_c|` (L1 over the
+/// channels, integer), along the rows (`across[y·w + x]`: from x−1 to x)
+/// and down the columns (`down[y·w + x]`: from y−1 to y); element 0 of each
+/// line is unused. The domain transform's step is `1 + σs/σr·Σ_c|ΔI_c|`
+/// (Gastal & Oliveira Eq. 11, the guide in units of full scale), so a
+/// pass's feedback `a^step` takes one of `max_diff + 1` values: a table,
+/// not an `exp` per pixel.
 struct Guide {
-    across: Vec<f32>,
-    down: Vec<f32>,
+    across: Vec<u32>,
+    down: Vec<u32>,
+    max_diff: u32,
 }
 
 impl Guide {
-    fn of(aif: &Frame, params: &DepthFilterParams) -> Guide {
+    fn of(aif: &Frame) -> Guide {
         let (w, h) = (aif.width() as usize, aif.height() as usize);
-        let scale = params.sigma_space_px / params.sigma_range / aif.format().max_value() as f32;
-        let channels: Vec<Vec<f32>> = match aif.view().pixels() {
-            PixelSlice::Gray8(p) => vec![p.iter().map(|&v| v as f32).collect()],
-            PixelSlice::Gray16(p) => vec![p.iter().map(|&v| v as f32).collect()],
-            PixelSlice::Rgb8(p) => (0..3)
-                .map(|c| p.iter().skip(c).step_by(3).map(|&v| v as f32).collect())
-                .collect(),
+        /// The differences of every pixel to its left and upper neighbour,
+        /// from a pixel slice of `c` channels.
+        fn diffs<T: Copy + Into<i32> + Sync>(
+            p: &[T],
+            w: usize,
+            h: usize,
+            c: usize,
+        ) -> (Vec<u32>, Vec<u32>) {
+            let d = |i: usize, j: usize| -> u32 {
+                (0..c)
+                    .map(|k| p[c * i + k].into().abs_diff(p[c * j + k].into()))
+                    .sum()
+            };
+            let mut across = vec![0u32; w * h];
+            across.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+                for (x, v) in row.iter_mut().enumerate().skip(1) {
+                    *v = d(y * w + x, y * w + x - 1);
+                }
+            });
+            let mut down = vec![0u32; w * h];
+            down.par_chunks_mut(w)
+                .enumerate()
+                .skip(1)
+                .for_each(|(y, row)| {
+                    for (x, v) in row.iter_mut().enumerate() {
+                        *v = d(y * w + x, (y - 1) * w + x);
+                    }
+                });
+            (across, down)
+        }
+        let ((across, down), channels) = match aif.view().pixels() {
+            PixelSlice::Gray8(p) => (diffs(p, w, h, 1), 1),
+            PixelSlice::Gray16(p) => (diffs(p, w, h, 1), 1),
+            PixelSlice::Rgb8(p) => (diffs(p, w, h, 3), 3),
         };
-        let step = |i: usize, j: usize| {
-            1.0 + scale * channels.iter().map(|c| (c[i] - c[j]).abs()).sum::<f32>()
-        };
-        let mut across = vec![1.0f32; w * h];
-        across.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for x in 1..w {
-                row[x] = step(y * w + x, y * w + x - 1);
-            }
-        });
-        let mut down = vec![1.0f32; w * h];
-        down.par_chunks_mut(h).enumerate().for_each(|(x, col)| {
-            for y in 1..h {
-                col[y] = step(y * w + x, (y - 1) * w + x);
-            }
-        });
-        Guide { across, down }
+        Guide {
+            across,
+            down,
+            max_diff: aif.format().max_value() * channels,
+        }
     }
+
+    /// `a^(1 + scale·diff)` for every difference there can be.
+    fn feedback_table(&self, scale: f32, ln_a: f32) -> Vec<f32> {
+        (0..=self.max_diff)
+            .map(|d| feedback(scale, d as f32, ln_a))
+            .collect()
+    }
+}
+
+/// The recursive filter's feedback across a guide difference `diff`:
+/// `a^(1 + scale·diff) = exp((1 + scale·diff)·ln a)`.
+#[inline]
+fn feedback(scale: f32, diff: f32, ln_a: f32) -> f32 {
+    ((1.0 + scale * diff) * ln_a).exp()
 }
 
 /// One horizontal pass of the recursive filter (Gastal & Oliveira Eq. 21),
 /// left to right then right to left, over every row of `len` values of
 /// `num` and `den` alike: `f[x] += a^d[x]·(f[x−1] − f[x])`.
-fn filter_rows(num: &mut [f32], den: &mut [f32], steps: &[f32], len: usize, ln_a: f32) {
+fn filter_rows(num: &mut [f32], den: &mut [f32], diffs: &[u32], len: usize, table: &[f32]) {
     num.par_chunks_mut(len)
         .zip(den.par_chunks_mut(len))
-        .zip(steps.par_chunks(len))
-        .for_each(|((num, den), steps)| {
-            let feedback: Vec<f32> = steps.iter().map(|&d| (d * ln_a).exp()).collect();
+        .zip(diffs.par_chunks(len))
+        .for_each(|((num, den), diffs)| {
             for x in 1..len {
-                let v = feedback[x];
+                let v = table[diffs[x] as usize];
                 num[x] += v * (num[x - 1] - num[x]);
                 den[x] += v * (den[x - 1] - den[x]);
             }
             for x in (0..len.saturating_sub(1)).rev() {
-                let v = feedback[x + 1];
+                let v = table[diffs[x + 1] as usize];
                 num[x] += v * (num[x + 1] - num[x]);
                 den[x] += v * (den[x + 1] - den[x]);
             }
         });
 }
 
-/// `src` (`rows` rows of `cols` values) transposed, in cache-sized tiles.
-pub(super) fn transpose(src: &[f32], cols: usize, rows: usize) -> Vec<f32> {
-    const TILE: usize = 32;
-    let mut out = vec![0.0f32; src.len()];
-    out.par_chunks_mut(TILE * rows)
-        .enumerate()
-        .for_each(|(tile, dst)| {
-            let c0 = tile * TILE;
-            let c1 = (c0 + TILE).min(cols);
-            for r0 in (0..rows).step_by(TILE) {
-                for c in c0..c1 {
-                    let line = &mut dst[(c - c0) * rows..(c - c0 + 1) * rows];
-                    for r in r0..(r0 + TILE).min(rows) {
-                        line[r] = src[r * cols + c];
-                    }
-                }
-            }
-        });
-    out
+/// One vertical pass over the row-major `f` (rows of `w`): top to bottom,
+/// then bottom to top, a whole row at a time (the same arithmetic as
+/// [`filter_rows`] down every column, in a vectorisable order).
+fn filter_columns(f: &mut [f32], diffs: &[u32], w: usize, table: &[f32]) {
+    let h = f.len() / w.max(1);
+    let mut v = vec![0.0f32; w];
+    for y in 1..h {
+        for (v, &d) in v.iter_mut().zip(&diffs[y * w..(y + 1) * w]) {
+            *v = table[d as usize];
+        }
+        let (above, below) = f.split_at_mut(y * w);
+        let (prev, cur) = (&above[(y - 1) * w..], &mut below[..w]);
+        for ((c, &p), &v) in cur.iter_mut().zip(prev).zip(&v) {
+            *c += v * (p - *c);
+        }
+    }
+    for y in (0..h.saturating_sub(1)).rev() {
+        for (v, &d) in v.iter_mut().zip(&diffs[(y + 1) * w..(y + 2) * w]) {
+            *v = table[d as usize];
+        }
+        let (above, below) = f.split_at_mut((y + 1) * w);
+        let (cur, next) = (&mut above[y * w..], &below[..w]);
+        for ((c, &n), &v) in cur.iter_mut().zip(next).zip(&v) {
+            *c += v * (n - *c);
+        }
+    }
 }
 
 /// The textbook recursive filter, one pixel at a time with plain indexing
-/// and no transposes: the reference [`regularize`]'s fast path is tested
+/// and an `exp` per step: the reference [`regularize`]'s fast path is tested
 /// against. Returns `RF(values)` for the guide of `aif`.
 #[cfg(test)]
 pub fn recursive_filter_reference(
@@ -222,28 +261,29 @@ pub fn recursive_filter_reference(
             .zip(px(b.0, b.1))
             .map(|(p, q)| (p - q).abs())
             .sum();
-        1.0 + params.sigma_space_px / params.sigma_range / max * diff
+        diff
     };
+    let scale = params.sigma_space_px / params.sigma_range / max;
     let mut f = values.to_vec();
     for i in 0..params.iterations {
         let ln_a = feedback_log(params, i);
         for y in 0..h {
             for x in 1..w {
-                let v = (step((x, y), (x - 1, y)) * ln_a).exp();
+                let v = feedback(scale, step((x, y), (x - 1, y)), ln_a);
                 f[y * w + x] += v * (f[y * w + x - 1] - f[y * w + x]);
             }
             for x in (0..w - 1).rev() {
-                let v = (step((x + 1, y), (x, y)) * ln_a).exp();
+                let v = feedback(scale, step((x + 1, y), (x, y)), ln_a);
                 f[y * w + x] += v * (f[y * w + x + 1] - f[y * w + x]);
             }
         }
         for x in 0..w {
             for y in 1..h {
-                let v = (step((x, y), (x, y - 1)) * ln_a).exp();
+                let v = feedback(scale, step((x, y), (x, y - 1)), ln_a);
                 f[y * w + x] += v * (f[(y - 1) * w + x] - f[y * w + x]);
             }
             for y in (0..h - 1).rev() {
-                let v = (step((x, y + 1), (x, y)) * ln_a).exp();
+                let v = feedback(scale, step((x, y + 1), (x, y)), ln_a);
                 f[y * w + x] += v * (f[(y + 1) * w + x] - f[y * w + x]);
             }
         }
@@ -307,13 +347,16 @@ mod tests {
             let params = DepthFilterParams {
                 sigma_space_px: 9.0,
                 sigma_range: 0.3,
+                halo_radius_px: 5,
                 ..Default::default()
             };
             let r = result_with(aif.clone(), depth.clone(), conf.clone());
             let fast = regularize(&r, &params).unwrap();
+            let halo = super::super::halo::halo_weights(&aif, 5);
             let weights: Vec<f32> = conf
                 .iter()
-                .map(|&c| confidence_weight(c, &params))
+                .zip(&halo)
+                .map(|(&c, &h)| confidence_weight(c, &params) * h)
                 .collect();
             let num: Vec<f32> = depth.iter().zip(&weights).map(|(d, w)| d * w).collect();
             let num = recursive_filter_reference(&num, &aif, &params);

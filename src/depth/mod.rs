@@ -85,7 +85,7 @@ impl Default for DepthFilterParams {
             trust_confidence: 0.4,
             trust_tolerance_planes: 1.5,
             keep_raw_from: 0.55,
-            halo_radius_px: 0,
+            halo_radius_px: 20,
         }
     }
 }
@@ -136,6 +136,11 @@ pub fn confidence_weight(confidence: f32, params: &DepthFilterParams) -> f32 {
     if t.is_nan() {
         0.0
     } else {
-        t.powf(params.weight_power)
+        let p = params.weight_power;
+        if p == p.round() {
+            t.powi(p as i32)
+        } else {
+            t.powf(p)
+        }
     }
 }
