@@ -329,6 +329,20 @@ mod tests {
     }
 
     #[test]
+    fn memory_is_two_entries_a_pixel_whatever_the_number_of_planes() {
+        let (w, h) = (16u32, 9u32);
+        let n = (w * h) as usize;
+        for planes in [2u32, 30, 300] {
+            let r = result(w, h, planes, Frame::gray8(w, h, vec![0; n]).unwrap());
+            let depth: Vec<f32> = (0..n).map(|i| (i % 97) as f32 * 0.37).collect();
+            let fusion = DepthGuidedFusion::new(&r, &depth).unwrap();
+            assert!(fusion.entries.len() <= 2 * n, "{planes} planes");
+            assert_eq!(fusion.acc.len(), n);
+            assert_eq!(fusion.starts.len(), planes as usize + 1);
+        }
+    }
+
+    #[test]
     fn missing_planes_keep_the_select_aif_and_bad_pushes_are_errors() {
         let (w, h) = (4u32, 3u32);
         let aif = Frame::gray8(w, h, vec![7; 12]).unwrap();

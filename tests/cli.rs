@@ -8,7 +8,7 @@ use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 use allfocus::io::{read_image, read_tiff_f32, write_multipage_tiff, write_png};
-use allfocus::{Frame, PixelFormat, Pixels};
+use allfocus::{Backend, Frame, PixelFormat, Pixels, StackConfig, Stacker};
 use serde_json::Value;
 
 const W: u32 = 120;
@@ -158,8 +158,13 @@ fn check_outputs(
         "index.png",
         "summary.json",
     ];
+    // With the depth regularised (the default), three more.
+    let regularized = out.join("depth_raw.tif").exists();
+    if regularized {
+        want.extend(["depth_raw.tif", "mask.png", "depth_color.png"]);
+    }
     want.sort();
-    assert_eq!(names, want, "exactly the six outputs, no temp files");
+    assert_eq!(names, want, "exactly the outputs, no temp files");
 
     let aif = read_image(out.join(aif_name)).unwrap();
     assert_eq!((aif.width(), aif.height(), aif.format()), (W, H, format));
@@ -169,6 +174,12 @@ fn check_outputs(
     assert_eq!((height.width(), height.height()), (W, H));
     let (dw, dh, depth) = read_tiff_f32(out.join("depth.tif")).unwrap();
     assert_eq!((dw, dh), (W, H));
+    // The paper's depth, which the bands pin down exactly.
+    let depth = if regularized {
+        read_tiff_f32(out.join("depth_raw.tif")).unwrap().2
+    } else {
+        depth
+    };
     let (cw, ch, confidence) = read_tiff_f32(out.join("confidence.tif")).unwrap();
     assert_eq!((cw, ch), (W, H));
     assert!(confidence.iter().all(|c| (0.0..1.0).contains(c)));
@@ -176,6 +187,7 @@ fn check_outputs(
     let s = summary(out);
     let swing = s["parameters"]["swing_um"].as_f64().unwrap() as f32;
     let d = swing / N as f32;
+    let blended = s["parameters"]["fusion"] == "depth";
     for b in 0..N {
         let k = plane_of(b);
         let source = frame(b, format);
@@ -188,11 +200,18 @@ fn check_outputs(
                 depth[i]
             );
             let c = format.channels();
-            assert_eq!(
-                pixel(&aif, i, c),
-                pixel(&source, i, c),
-                "AIF takes band {b} from its sharp frame"
-            );
+            let (got, want) = (pixel(&aif, i, c), pixel(&source, i, c));
+            if blended {
+                // The depth-guided blend: the sharp frame, with at most a
+                // small share of its neighbour (the sub-plane depth).
+                let close = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(&g, &w)| g.abs_diff(w) <= format.max_value() / 50);
+                assert!(close, "AIF of band {b}: {got:?}, its sharp frame {want:?}");
+            } else {
+                assert_eq!(got, want, "AIF takes band {b} from its sharp frame");
+            }
         }
     }
 }
@@ -501,6 +520,8 @@ fn failure_keeps_earlier_outputs_untouched() {
     ]);
     assert!(ok.status.success());
     let before = fs::read(out.join("index.png")).unwrap();
+    let written = fs::read_dir(&out).unwrap().count();
+    assert_eq!(written, 9, "the nine outputs of the defaults");
     let bad = tmp.path().join("bad.png");
     fs::write(&bad, "nope").unwrap();
     let o = allfocus(&[
@@ -514,7 +535,11 @@ fn failure_keeps_earlier_outputs_untouched() {
     ]);
     assert!(!o.status.success());
     assert_eq!(fs::read(out.join("index.png")).unwrap(), before);
-    assert_eq!(fs::read_dir(&out).unwrap().count(), 6, "no temp files left");
+    assert_eq!(
+        fs::read_dir(&out).unwrap().count(),
+        written,
+        "no temp files left"
+    );
 }
 
 #[test]
@@ -853,6 +878,124 @@ fn folder_inputs_are_read_as_a_numbered_series() {
             path_str(&strict),
         ],
         &strict,
+    );
+}
+
+/// The defaults regularise the depth and blend the AIF from the planes
+/// around it: better depth and AIF than the paper's selection on a simulated
+/// scene, the same bits whatever the thread count; `--fusion select
+/// --depth-filter none` writes exactly what the stacker gives (today's
+/// outputs, as the library's `Stacker` makes them).
+#[test]
+fn depth_filter_and_fusion_beat_the_selection_and_the_exact_path_stays() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("sim");
+    allfocus_ok(&[
+        "simulate",
+        "--scene",
+        "spheres",
+        "--size",
+        "192x160",
+        "--frame",
+        "1",
+        "--seed",
+        "4",
+        "--out",
+        path_str(&sim),
+    ]);
+    let stack = |out: &str, extra: &[&str], threads: &str| {
+        let out = tmp.path().join(out);
+        let mut args = vec![
+            "stack",
+            path_str(&sim),
+            "--out",
+            path_str(&out),
+            "--backend",
+            "cpu",
+        ];
+        args.extend_from_slice(extra);
+        let o = Command::new(env!("CARGO_BIN_EXE_allfocus"))
+            .args(&args)
+            .env("RAYON_NUM_THREADS", threads)
+            .env("XDG_RUNTIME_DIR", runtime_dir())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let best = stack("best", &[], "2");
+    let exact = stack(
+        "exact",
+        &["--fusion", "select", "--depth-filter", "none"],
+        "2",
+    );
+    for f in ["depth_raw.tif", "mask.png", "depth_color.png"] {
+        assert!(best.join(f).is_file(), "{f}");
+        assert!(!exact.join(f).exists(), "{f} with --depth-filter none");
+    }
+    let p = &summary(&best)["parameters"];
+    assert_eq!(p["depth_filter"], "edge-aware");
+    assert_eq!(p["fusion"], "depth");
+    assert_eq!(p["depth_filter_params"]["halo_radius_px"], 20);
+    assert!(summary(&exact)["parameters"]["depth_filter_params"].is_null());
+
+    let e = eval_json(&sim, &best);
+    let x = eval_json(&sim, &exact);
+    let rmse = |v: &Value, k: &str| v[k]["rmse_um"].as_f64().unwrap();
+    let psnr = |v: &Value| v["aif"]["psnr_db"].as_f64().unwrap();
+    assert_eq!(
+        rmse(&e, "depth_raw"),
+        rmse(&x, "depth"),
+        "depth_raw.tif is the paper's"
+    );
+    assert!(
+        rmse(&e, "depth") < 0.5 * rmse(&x, "depth"),
+        "regularised {} µm, paper {} µm",
+        rmse(&e, "depth"),
+        rmse(&x, "depth")
+    );
+    assert!(
+        psnr(&e) > psnr(&x),
+        "fusion {} dB, select {} dB",
+        psnr(&e),
+        psnr(&x)
+    );
+    let trusted = e["trusted_fraction"].as_f64().unwrap();
+    assert!(trusted > 0.0 && trusted < 1.0, "{trusted}");
+    assert!(rmse(&e, "depth_trusted") <= rmse(&e, "depth") * 1.5);
+
+    // One thread or three: the same bits.
+    let one = stack("one", &[], "1");
+    let three = stack("three", &[], "3");
+    for f in ["aif.png", "depth.tif", "mask.png", "depth_raw.tif"] {
+        let b = fs::read(best.join(f)).unwrap();
+        assert_eq!(b, fs::read(one.join(f)).unwrap(), "{f}, 1 thread");
+        assert_eq!(b, fs::read(three.join(f)).unwrap(), "{f}, 3 threads");
+    }
+
+    // The exact path is the stacker's result, as the library makes it.
+    let frames: Vec<PathBuf> = (0..30)
+        .map(|k| sim.join(format!("frame_{k:03}.png")))
+        .collect();
+    let frames: Vec<Frame> = frames.iter().map(|p| read_image(p).unwrap()).collect();
+    let swing = summary(&exact)["parameters"]["swing_um"].as_f64().unwrap() as f32;
+    let config = StackConfig::new(192, 160, frames[0].format(), 30).with_swing(swing);
+    let mut stacker = Stacker::new(config, Backend::Cpu).unwrap();
+    let descending = summary(&exact)["parameters"]["descending"] == true;
+    for (i, f) in frames.iter().enumerate() {
+        stacker
+            .push(f, if descending { 29 - i } else { i })
+            .unwrap();
+    }
+    let r = stacker.finish().unwrap();
+    assert_eq!(read_image(exact.join("aif.png")).unwrap(), r.aif);
+    assert_eq!(
+        read_tiff_f32(exact.join("depth.tif")).unwrap().2,
+        r.depth_um
+    );
+    assert_eq!(
+        read_image(exact.join("index.png")).unwrap().pixels(),
+        &Pixels::Gray16(r.index.clone())
     );
 }
 
