@@ -114,6 +114,22 @@ impl Tables {
         Ok(())
     }
 
+    /// [`Tables::check`], and whether `frame` has the source size the
+    /// tables were made for.
+    pub fn check_frame(&self, frame: &FrameView<'_>) -> Result<()> {
+        self.check()?;
+        let p = self.params;
+        if (frame.width(), frame.height()) != (p.src_width, p.src_height) {
+            return Err(Error::SizeMismatch {
+                want_w: p.src_width,
+                want_h: p.src_height,
+                got_w: frame.width(),
+                got_h: frame.height(),
+            });
+        }
+        Ok(())
+    }
+
     /// The fixed-point source coordinate of output pixel (x, y).
     #[inline]
     pub fn coord(&self, x: usize, y: usize) -> (i32, i32) {
@@ -186,16 +202,8 @@ pub fn warp_into<'a>(
     out: &mut Frame,
 ) -> Result<()> {
     let frame = frame.into();
-    tables.check()?;
+    tables.check_frame(&frame)?;
     let p = tables.params;
-    if (frame.width(), frame.height()) != (p.src_width, p.src_height) {
-        return Err(Error::SizeMismatch {
-            want_w: p.src_width,
-            want_h: p.src_height,
-            got_w: frame.width(),
-            got_h: frame.height(),
-        });
-    }
     if (out.width(), out.height(), out.format()) != (p.width, p.height, frame.format()) {
         *out = Frame::zeros(p.width, p.height, frame.format())?;
     }

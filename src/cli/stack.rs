@@ -404,6 +404,34 @@ pub fn stack_to_dir_with(
             Ok(frame)
         };
 
+    // A second pass over the planes in input order: the kept frames, or
+    // every frame decoded again.
+    type Each<'e> = dyn FnMut(usize, &str, &mut Frame) -> Result<()> + 'e;
+    let planes_again = |kept_frames: &mut Vec<Frame>,
+                        decode: &mut Duration,
+                        what: &str,
+                        each: &mut Each|
+     -> Result<()> {
+        let mut again = if kept_frames.is_empty() {
+            Some(FrameSource::open_with(inputs, &opts.discovery)?)
+        } else {
+            None
+        };
+        let mut progress = pipeline.progress.then(|| Progress::new(n, what));
+        for (i, label) in labels.iter().enumerate() {
+            let mut decoded;
+            let f = match again.as_mut() {
+                Some(src) => {
+                    decoded = next_frame(src, label, decode)?;
+                    &mut decoded
+                }
+                None => &mut kept_frames[i],
+            };
+            each(i, label, f)?;
+            progress.iter_mut().for_each(Progress::inc);
+        }
+        Ok(())
+    };
     let first = next_frame(&mut source, &labels[0], &mut decode)?;
     let t = Instant::now();
     let config = StackConfig::new(first.width(), first.height(), first.format(), n)
@@ -583,35 +611,26 @@ pub fn stack_to_dir_with(
             stacker.finish()?;
             compute += t.elapsed();
         }
-        let mut again = (!keep)
-            .then(|| FrameSource::open_with(inputs, &opts.discovery))
-            .transpose()?;
-        let mut progress = pipeline.progress.then(|| Progress::new(n, "aligning"));
         let mut out = Frame::zeros(config.width, config.height, config.format)?;
-        for (i, label) in labels.iter().enumerate() {
-            let decoded;
-            let f = match again.as_mut() {
-                Some(src) => {
-                    decoded = next_frame(src, label, &mut decode)?;
-                    &decoded
-                }
-                None => &kept_frames[i],
-            };
-            let t = Instant::now();
-            warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
-            align_time += t.elapsed();
-            let t = Instant::now();
-            stacker
-                .push(&out, plane_of(i))
-                .map_err(|e| frame_error(e, label))?;
-            compute += t.elapsed();
-            if keep {
-                // The kept frame becomes the warped one, for the fusion;
-                // its buffer takes the next warp.
-                std::mem::swap(&mut kept_frames[i], &mut out);
-            }
-            progress.iter_mut().for_each(Progress::inc);
-        }
+        planes_again(
+            &mut kept_frames,
+            &mut decode,
+            "aligning",
+            &mut |i, label, f| {
+                let t = Instant::now();
+                warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
+                align_time += t.elapsed();
+                let t = Instant::now();
+                stacker
+                    .push(&out, plane_of(i))
+                    .map_err(|e| frame_error(e, label))?;
+                compute += t.elapsed();
+                // A kept frame becomes the warped one, for the fusion; its
+                // buffer takes the next warp.
+                std::mem::swap(f, &mut out);
+                Ok(())
+            },
+        )?;
     }
     let t = Instant::now();
     let mut result = match kept {
@@ -635,33 +654,26 @@ pub fn stack_to_dir_with(
         let t = Instant::now();
         let decode_before = decode;
         let mut fusion = DepthGuidedFusion::new(&result, result.best_depth_um())?;
-        let mut again = (!keep)
-            .then(|| FrameSource::open_with(inputs, &opts.discovery))
-            .transpose()?;
-        let mut progress = pipeline.progress.then(|| Progress::new(n, "fusing"));
         let mut out = Frame::zeros(config.width, config.height, config.format)?;
-        for (i, label) in labels.iter().enumerate() {
-            let decoded;
-            let f = match again.as_mut() {
-                Some(src) => {
-                    decoded = next_frame(src, label, &mut decode)?;
-                    &decoded
-                }
-                None => &kept_frames[i],
-            };
-            // Kept frames were warped in place by the warp pass.
-            let f = match alignment.as_ref().filter(|_| warped && !keep) {
-                Some(a) => {
-                    warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
-                    &out
-                }
-                None => f,
-            };
-            fusion
-                .push(f, plane_of(i))
-                .map_err(|e| frame_error(e, label))?;
-            progress.iter_mut().for_each(Progress::inc);
-        }
+        planes_again(
+            &mut kept_frames,
+            &mut decode,
+            "fusing",
+            &mut |i, label, f| {
+                // Kept frames were warped in place by the warp pass.
+                let f = match alignment.as_ref().filter(|_| warped && !keep) {
+                    Some(a) => {
+                        warp_plane(a, plane_of(i), f, &mut out)
+                            .map_err(|e| frame_error(e, label))?;
+                        &out
+                    }
+                    None => &*f,
+                };
+                fusion
+                    .push(f, plane_of(i))
+                    .map_err(|e| frame_error(e, label))
+            },
+        )?;
         result.aif = fusion.finish()?;
         fusion_time = t.elapsed().saturating_sub(decode - decode_before);
     }

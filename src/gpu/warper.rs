@@ -20,21 +20,6 @@ pub(super) fn warp_pipeline(device: &wgpu::Device) -> wgpu::ComputePipeline {
     pipeline(device, "warp", shader::source(shader::WARP, &[]), "main")
 }
 
-/// Checks `frame` against `tables`.
-pub(super) fn check(frame: &FrameView<'_>, tables: &Tables) -> Result<()> {
-    tables.check()?;
-    let p = tables.params;
-    if (frame.width(), frame.height()) != (p.src_width, p.src_height) {
-        return Err(Error::SizeMismatch {
-            want_w: p.src_width,
-            want_h: p.src_height,
-            got_w: frame.width(),
-            got_h: frame.height(),
-        });
-    }
-    Ok(())
-}
-
 /// Checks a buffer of `bytes` for `what` against the device's binding size.
 fn fits(ctx: &GpuContext, what: &str, bytes: u64) -> Result<()> {
     let limit = ctx
@@ -103,7 +88,7 @@ impl Warper {
     /// `tables` into a new `width`×`height` frame of its format.
     pub fn warp<'a>(&self, frame: impl Into<FrameView<'a>>, tables: &Tables) -> Result<Frame> {
         let frame = frame.into();
-        check(&frame, tables)?;
+        tables.check_frame(&frame)?;
         let ctx = &self.ctx;
         let params = tables.params;
         let band = WarpBand::whole(&params, frame.format());

@@ -532,16 +532,8 @@ impl Stacker {
         tables: &crate::align::warp::Tables,
     ) -> Result<()> {
         let frame = frame.into();
-        tables.check()?;
+        tables.check_frame(&frame)?;
         let p = tables.params;
-        if (frame.width(), frame.height()) != (p.src_width, p.src_height) {
-            return Err(Error::SizeMismatch {
-                want_w: p.src_width,
-                want_h: p.src_height,
-                got_w: frame.width(),
-                got_h: frame.height(),
-            });
-        }
         let neighbour = self.check(frame, (p.width, p.height), plane)?;
         self.engine.push_warped(
             frame,
