@@ -1,4 +1,4 @@
-// The warp of one frame into the reference geometry, bilinear in fixed
+// The warp of one frame into the reference geometry, bicubic in fixed
 // point, integers only (docs/design.md, "Where new code goes": the align
 // stage). For output pixel (x, y) the frame is sampled at the fixed-point
 // coordinate
@@ -6,11 +6,12 @@
 //   U = col_u[x] + row_u[y],  V = col_v[x] + row_v[y]   (1/256 px, i32)
 //
 // from the host's tables (`align::warp::Tables` in src/align/warp.rs, which
-// hold all the floating point), clamped to [0, (w - 1) 256] x [0, (h - 1) 256]
-// (the border pixels repeat); x0 = U >> 8, fx = U & 255, the taps x0 and
-// min(x0 + 1, w - 1) (rows likewise), and the value is
-// (sum w v + 2^15) >> 16 with weights (256 - fx)(256 - fy), fx (256 - fy),
-// (256 - fx) fy, fx fy, at most 65535 2^16 + 2^15 < 2^32 in u32.
+// hold all the floating point), clamped to [0, (w - 1) 256] x [0, (h - 1) 256];
+// x0 = U >> 8, fx = U & 255, the taps x0 - 1 .. x0 + 2 clamped to the frame
+// (the border pixels repeat; rows likewise), and the Catmull-Rom weights
+// `cubic_weights()[fx]` (4 integers summing to 2^11, uploaded after the
+// tables): each tap row (sum w v + 2^10) >> 11, then the column the same,
+// clamped to the sample range; every sum below 65535 2^11 1.25 < 2^31 in i32.
 // CPU twin: `warp_invocation` in src/gpu/twin/warp.rs; both agree with
 // `align::warp::warp_into` bit for bit.
 //
@@ -26,7 +27,8 @@
 @group(0) @binding(1) var<uniform> band: WarpBand;
 // The frame's bytes, little-endian in words.
 @group(0) @binding(2) var<storage, read> src: array<u32>;
-// col_u[width], col_v[width], row_u[height], row_v[height].
+// col_u[width], col_v[width], row_u[height], row_v[height], then the cubic
+// weights: 256 fractions x 4 taps.
 @group(0) @binding(3) var<storage, read> coords: array<i32>;
 @group(0) @binding(4) var<storage, read_write> out: array<u32>;
 
@@ -61,16 +63,22 @@ fn sample(x: u32, y: u32, ch: u32) -> u32 {
     let v = clamp(v0, 0, (i32(sh) - 1) * ONE);
     let x0 = u32(u >> 8u);
     let y0 = u32(v >> 8u);
-    let x1 = min(x0 + 1u, sw - 1u);
-    let y1 = min(y0 + 1u, sh - 1u);
+    // The cubic weights follow the coordinate tables: 4 per fraction.
+    let table = u32(2 * w + 2 * h);
     let fx = u32(u & (ONE - 1));
     let fy = u32(v & (ONE - 1));
-    let one = u32(ONE);
-    let s = load(y0 * sw + x0, ch) * ((one - fx) * (one - fy))
-        + load(y0 * sw + x1, ch) * (fx * (one - fy))
-        + load(y1 * sw + x0, ch) * ((one - fx) * fy)
-        + load(y1 * sw + x1, ch) * (fx * fy);
-    return (s + 32768u) >> 16u;
+    var col = 0;
+    for (var r = 0u; r < 4u; r++) {
+        let yy = min(max(y0 + r, 1u) - 1u, sh - 1u);
+        var row = 0;
+        for (var i = 0u; i < 4u; i++) {
+            let xx = min(max(x0 + i, 1u) - 1u, sw - 1u);
+            row += i32(load(yy * sw + xx, ch)) * coords[table + 4u * fx + i];
+        }
+        col += ((row + 1024) >> 11u) * coords[table + 4u * fy + r];
+    }
+    let top = select(255, 65535, band.format == 1u);
+    return u32(clamp((col + 1024) >> 11u, 0, top));
 }
 
 @compute @workgroup_size(64)

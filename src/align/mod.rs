@@ -12,7 +12,7 @@
 //!    so they match best), by ECC on a pyramid of reduced grey planes
 //!    ([`ecc`]); the transforms are chained to the reference. A plane that
 //!    cannot be aligned takes its neighbour's transform and is reported.
-//! 2. **Warping** ([`warp`]): each frame resampled, bilinear in fixed point,
+//! 2. **Warping** ([`warp`]): each frame resampled, bicubic (Catmull-Rom) in fixed point,
 //!    into the reference geometry.
 //!
 //! A [`Transform`] maps a **reference pixel to a frame pixel** (the frame is

@@ -137,6 +137,12 @@ pub fn warp_coords(t: &Tables) -> Vec<i32> {
         .into_iter()
         .flatten()
         .copied()
+        .chain(
+            crate::align::warp::cubic_weights()
+                .iter()
+                .flatten()
+                .copied(),
+        )
         .collect()
 }
 

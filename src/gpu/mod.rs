@@ -5,7 +5,7 @@
 //! structs ([`crate::stack::SweepParams`] plus [`BandParams`] /
 //! [`BatchParams`]; [`crate::align::warp::WarpParams`] plus [`WarpBand`]
 //! for the warp):
-//! - `warp.wgsl`: the align stage's warp (docs/design.md), bilinear in
+//! - `warp.wgsl`: the align stage's warp (docs/design.md), bicubic in
 //!   fixed point on the tables of [`crate::align::warp::Tables`], so its
 //!   pixels equal the CPU warp's bit for bit; one invocation per output
 //!   word. [`Warper`] warps one frame; `Stacker::push_warped` warps in the

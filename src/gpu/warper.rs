@@ -215,7 +215,8 @@ impl WarpStage {
         let mut stage = WarpStage {
             pipeline: warp_pipeline(device),
             params: uniform(device, "warp params", &[0; 16], queue),
-            coords: storage(device, "warp coords", 2 * (w + h) * 4),
+            // The coordinate tables and the 256 × 4 cubic weights.
+            coords: storage(device, "warp coords", (2 * (w + h) + 1024) * 4),
             src: storage(device, "warp src", src_bytes),
             src_bytes,
             bands,

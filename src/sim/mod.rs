@@ -613,7 +613,7 @@ pub fn plane_motion(
         .collect()
 }
 
-/// Moves every frame of `stack` by [`plane_motion`] (bilinear, borders
+/// Moves every frame of `stack` by [`plane_motion`] (bicubic, borders
 /// repeated) and records the maps in `truth.transforms`.
 pub fn apply_motion(
     stack: &mut SimStack,

@@ -38,15 +38,23 @@ fn sample(
     let u = u0.clamp(0, (sw as i32 - 1) * ONE);
     let v = v0.clamp(0, (sh as i32 - 1) * ONE);
     let (x0, y0) = ((u >> 8) as u32, (v >> 8) as u32);
-    let x1 = (x0 + 1).min(sw - 1);
-    let y1 = (y0 + 1).min(sh - 1);
-    let (fx, fy) = ((u & (ONE - 1)) as u32, (v & (ONE - 1)) as u32);
-    let one = ONE as u32;
-    let s = load(band, src, y0 * sw + x0, ch) * ((one - fx) * (one - fy))
-        + load(band, src, y0 * sw + x1, ch) * (fx * (one - fy))
-        + load(band, src, y1 * sw + x0, ch) * ((one - fx) * fy)
-        + load(band, src, y1 * sw + x1, ch) * (fx * fy);
-    (s + 32768) >> 16
+    // The cubic weights follow the coordinate tables: 4 per fraction.
+    let table = (2 * w + 2 * h) as usize;
+    let weight = |f: i32, i: usize| coords[table + 4 * f as usize + i];
+    let (fx, fy) = (u & (ONE - 1), v & (ONE - 1));
+    let tap = |c0: u32, n: u32, i: u32| (c0 + i).saturating_sub(1).min(n - 1);
+    let mut col = 0i32;
+    for r in 0..4 {
+        let yy = tap(y0, sh, r);
+        let mut row = 0i32;
+        for i in 0..4 {
+            let xx = tap(x0, sw, i);
+            row += load(band, src, yy * sw + xx, ch) as i32 * weight(fx, i as usize);
+        }
+        col += ((row + 1024) >> 11) * weight(fy, r as usize);
+    }
+    let max = if band.format == 1 { 65535 } else { 255 };
+    ((col + 1024) >> 11).clamp(0, max) as u32
 }
 
 /// Twin of `warp.wgsl` `main` at invocation (wx, row): word `wx` of output
