@@ -270,14 +270,12 @@ fn rows<T: Sample, const C: usize>(src: &[T], dst: &mut [T], w: usize, t: &Table
             if x0 >= 1 && y0 >= 1 && x0 + 2 < sw && y0 + 2 < sh {
                 // Inside: the 4×4 taps without clamping (the same values
                 // the clamped taps give there).
-                for c in 0..C {
-                    let mut h = [0i32; 4];
-                    for (r, h) in h.iter_mut().enumerate() {
+                for (c, out) in px.iter_mut().enumerate() {
+                    let h = [0, 1, 2, 3].map(|r| {
                         let at = ((y0 + r - 1) * sw + x0 - 1) * C + c;
-                        let v = [0, 1, 2, 3].map(|i| src[at + i * C].widen());
-                        *h = cubic_sum(v, wx);
-                    }
-                    px[c] = T::narrow(cubic_sum(h, wy));
+                        cubic_sum([0, 1, 2, 3].map(|i| src[at + i * C].widen()), wx)
+                    });
+                    *out = T::narrow(cubic_sum(h, wy));
                 }
                 continue;
             }

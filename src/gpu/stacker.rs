@@ -76,10 +76,20 @@ pub(super) fn bind_group(
     pipe: &wgpu::ComputePipeline,
     res: &[wgpu::BindingResource<'_>],
 ) -> wgpu::BindGroup {
-    let entries: Vec<_> = (0u32..)
-        .zip(res)
-        .map(|(binding, r)| wgpu::BindGroupEntry {
-            binding,
+    let res: Vec<_> = (0u32..).zip(res.iter().cloned()).collect();
+    bind_group_at(device, pipe, &res)
+}
+
+/// A bind group of `pipe`'s group 0: each resource at its binding.
+pub(super) fn bind_group_at(
+    device: &wgpu::Device,
+    pipe: &wgpu::ComputePipeline,
+    res: &[(u32, wgpu::BindingResource<'_>)],
+) -> wgpu::BindGroup {
+    let entries: Vec<_> = res
+        .iter()
+        .map(|(i, r)| wgpu::BindGroupEntry {
+            binding: *i,
             resource: r.clone(),
         })
         .collect();
@@ -232,18 +242,7 @@ impl GpuStacker {
             wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         );
         let group_at = |pipe: &wgpu::ComputePipeline, res: &[(u32, wgpu::BindingResource<'_>)]| {
-            let entries: Vec<_> = res
-                .iter()
-                .map(|(i, r)| wgpu::BindGroupEntry {
-                    binding: *i,
-                    resource: r.clone(),
-                })
-                .collect();
-            device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: None,
-                layout: &pipe.get_bind_group_layout(0),
-                entries: &entries,
-            })
+            bind_group_at(device, pipe, res)
         };
         let group = |pipe: &wgpu::ComputePipeline, res: &[wgpu::BindingResource<'_>]| {
             let res: Vec<_> = (0u32..).zip(res.iter().cloned()).collect();

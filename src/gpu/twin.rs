@@ -216,13 +216,8 @@ mod tests {
     }
 
     fn frames(w: u32, h: u32, format: PixelFormat, n: usize, seed: u64) -> Vec<Frame> {
-        let mut s = seed;
-        let mut next = move || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 33) as u32
-        };
+        let mut rng = crate::sim::rng::Rng::new(seed);
+        let mut next = move || (rng.next_u64() >> 32) as u32;
         let len = (w * h) as usize * format.channels();
         (0..n)
             .map(|_| {

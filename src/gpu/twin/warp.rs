@@ -117,13 +117,8 @@ mod tests {
     use crate::frame::{Frame, PixelFormat};
 
     fn noise(w: u32, h: u32, format: PixelFormat, seed: u64) -> Frame {
-        let mut s = seed;
-        let mut next = move || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 33) as u32
-        };
+        let mut rng = crate::sim::rng::Rng::new(seed);
+        let mut next = move || (rng.next_u64() >> 32) as u32;
         let len = (w * h) as usize * format.channels();
         match format {
             PixelFormat::Gray8 => Frame::gray8(w, h, (0..len).map(|_| next() as u8).collect()),
