@@ -1080,6 +1080,15 @@ fn alignment_recovers_known_motion_and_leaves_still_stacks_alone() {
         read_image(cropped.join("aif.png")).unwrap().width() as u64,
         w
     );
+    // eval scores a cropped result on the same rectangle of the truth.
+    let ec = eval_json(&moving, &cropped);
+    assert_eq!(ec["width"].as_u64().unwrap(), w);
+    assert!(
+        psnr(&ec) > psnr(&e) - 0.5,
+        "cropped {} dB, whole {} dB",
+        psnr(&ec),
+        psnr(&e)
+    );
 
     // A still stack: auto looks, finds nothing, and stacks as none does.
     let still = sim("still", &[]);

@@ -599,6 +599,33 @@ pub fn estimate(
     })
 }
 
+/// The rectangle `rect` (`[x, y, width, height]`, inside) of the row-major
+/// `v` of `channels` values a pixel, rows `w` pixels long; empty stays empty.
+pub fn cut<T: Copy>(v: &[T], w: u32, rect: [u32; 4], channels: usize) -> Vec<T> {
+    if v.is_empty() {
+        return Vec::new();
+    }
+    let [x0, y0, cw, ch] = rect.map(|v| v as usize);
+    let w = w as usize;
+    (y0..y0 + ch)
+        .flat_map(|y| {
+            v[(y * w + x0) * channels..(y * w + x0 + cw) * channels]
+                .iter()
+                .copied()
+        })
+        .collect()
+}
+
+/// A frame cut to `rect` (inside it).
+pub fn cut_frame(f: &Frame, rect: [u32; 4]) -> Result<Frame> {
+    let (w, [_, _, cw, ch]) = (f.width(), rect);
+    match f.pixels() {
+        Pixels::Gray8(v) => Frame::gray8(cw, ch, cut(v, w, rect, 1)),
+        Pixels::Gray16(v) => Frame::gray16(cw, ch, cut(v, w, rect, 1)),
+        Pixels::Rgb8(v) => Frame::rgb8(cw, ch, cut(v, w, rect, 3)),
+    }
+}
+
 /// The rectangle `[x, y, width, height]` of a stack's result (`--crop`):
 /// every per-pixel output cut to it.
 pub fn crop_result(r: &StackResult, rect: [u32; 4]) -> Result<StackResult> {
@@ -609,25 +636,7 @@ pub fn crop_result(r: &StackResult, rect: [u32; 4]) -> Result<StackResult> {
             r.width, r.height
         )));
     }
-    fn cut<T: Copy>(v: &[T], w: u32, rect: [u32; 4], channels: usize) -> Vec<T> {
-        if v.is_empty() {
-            return Vec::new();
-        }
-        let [x0, y0, cw, ch] = rect.map(|v| v as usize);
-        let w = w as usize;
-        (y0..y0 + ch)
-            .flat_map(|y| {
-                v[(y * w + x0) * channels..(y * w + x0 + cw) * channels]
-                    .iter()
-                    .copied()
-            })
-            .collect()
-    }
-    let aif = match r.aif.pixels() {
-        Pixels::Gray8(v) => Frame::gray8(cw, ch, cut(v, r.width, rect, 1))?,
-        Pixels::Gray16(v) => Frame::gray16(cw, ch, cut(v, r.width, rect, 1))?,
-        Pixels::Rgb8(v) => Frame::rgb8(cw, ch, cut(v, r.width, rect, 3))?,
-    };
+    let aif = cut_frame(&r.aif, rect)?;
     Ok(StackResult {
         width: cw,
         height: ch,

@@ -111,6 +111,21 @@ pub fn load_result(dir: &Path) -> Result<StackResult> {
     Ok(result)
 }
 
+/// `summary.json`'s `alignment.crop`, when the result was cropped.
+fn crop_of(dir: &Path) -> Result<Option<[u32; 4]>> {
+    let path = dir.join(SUMMARY_JSON);
+    let v: serde_json::Value = serde_json::from_str(&fs::read_to_string(&path)?)
+        .with_context(|| format!("{} is not valid JSON", path.display()))?;
+    Ok(match &v["alignment"]["crop"] {
+        serde_json::Value::Null => None,
+        c => {
+            Some(serde_json::from_value(c.clone()).with_context(|| {
+                format!("{}: alignment.crop is not [x, y, w, h]", path.display())
+            })?)
+        }
+    })
+}
+
 pub fn run(args: EvalArgs) -> Result<()> {
     let truth = Truth::load(&args.truth)?;
     if let Some(path) = &args.aif {
@@ -150,6 +165,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         .as_deref()
         .context("--result or --aif is needed")?;
     let result = load_result(dir)?;
+    // A result written with `--crop` is scored on the same rectangle of the
+    // truth.
+    let crop = crop_of(dir)?;
+    let truth = match crop {
+        Some(rect) => truth.cropped(rect)?,
+        None => truth,
+    };
     let report = evaluate(&truth, &result)?;
     let alignment = score_alignment(&truth, dir)?;
     let halo = halo_for_truth(&truth, &result.aif)?;

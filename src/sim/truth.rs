@@ -126,6 +126,32 @@ pub struct Truth {
     pub transforms: Vec<[[f64; 3]; 2]>,
 }
 
+impl Truth {
+    /// The truth of a result written with `--crop`: its images cut to
+    /// `rect` (`[x, y, width, height]` in reference pixels, as summary.json
+    /// records it). Positions keep the reference frame's coordinates.
+    pub fn cropped(&self, rect: [u32; 4]) -> Result<Truth> {
+        let [x0, y0, cw, ch] = rect;
+        if cw == 0 || ch == 0 || x0 + cw > self.width || y0 + ch > self.height {
+            return Err(Error::InvalidParameter(format!(
+                "crop rectangle {rect:?} is not inside the {}x{} truth",
+                self.width, self.height
+            )));
+        }
+        let cut = |v: &[f32]| crate::align::cut(v, self.width, rect, 1);
+        let depth_mask = crate::align::cut(&self.depth_mask, self.width, rect, 1);
+        Ok(Truth {
+            width: cw,
+            height: ch,
+            aif: crate::align::cut_frame(&self.aif, rect)?,
+            depth_um: cut(&self.depth_um),
+            mask_pixels: depth_mask.iter().filter(|&&m| m).count(),
+            depth_mask,
+            ..self.clone()
+        })
+    }
+}
+
 fn placeholder_frame() -> Frame {
     Frame::gray8(1, 1, vec![0]).expect("a 1x1 frame is valid")
 }
