@@ -19,8 +19,9 @@
 //! column, `(Σ w·h + 2¹⁰) >> 11`, clamped to the sample range (the cubic
 //! overshoots at edges). For 16-bit samples every sum stays below
 //! 65535·2¹¹·1.25 < 2³¹. Bicubic keeps the fine texture a focus stack is
-//! made of: a sub-pixel shift there and back costs 45.6 dB of PSNR bilinear
-//! and 48.6 dB bicubic on the simulator's textured surface.
+//! made of: a sub-pixel shift there and back costs 48.2 dB of PSNR on the
+//! simulator's textured surface, 45.6 dB with the bilinear warp this
+//! replaced (`examples/align_checks.rs`, docs/accuracy.md).
 //! [`Tables::covered`] tells which output pixels the frame covers.
 //!
 //! The GPU runs the same arithmetic in `shaders/warp.wgsl` on these very
