@@ -86,6 +86,9 @@ pub struct AlignSummary {
     pub model: AlignModel,
     /// `--align-reference` as given (null: the middle plane).
     pub reference_requested: Option<usize>,
+    /// Whether `--align-exposure` matched every frame's brightness to the
+    /// reference plane's (the gains and offsets are in align.json).
+    pub exposure: bool,
     /// Whether `--crop` was given.
     pub crop_requested: bool,
     /// The reference plane k; null when nothing was estimated.
@@ -384,6 +387,7 @@ mod tests {
                 mode: AlignMode::None,
                 model: AlignModel::default(),
                 reference_requested: None,
+                exposure: false,
                 crop_requested: false,
                 reference: None,
                 estimated: false,

@@ -1011,6 +1011,85 @@ fn eval_json(sim: &Path, res: &Path) -> Value {
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
+/// A simulated stack whose light flickers (±10 % a plane): `--align-exposure`
+/// finds each plane's gain (align.json), brings the AIF back near the
+/// steady stack's and far above the uncorrected one, with and without a
+/// warp; `--align none --align-exposure` corrects brightness alone.
+#[test]
+fn align_exposure_undoes_flicker() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = |name: &str, extra: &[&str]| {
+        let dir = tmp.path().join(name);
+        let mut args = vec![
+            "simulate", "--scene", "surface", "--size", "192x160", "--frame", "1", "--seed", "3",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", path_str(&dir)]);
+        allfocus_ok(&args);
+        dir
+    };
+    let stack = |input: &Path, out: &str, extra: &[&str]| {
+        let out = tmp.path().join(out);
+        let mut args = vec!["stack", path_str(input), "--out", path_str(&out)];
+        args.extend_from_slice(extra);
+        allfocus_ok(&args);
+        out
+    };
+    let psnr = |sim: &Path, r: &Path| eval_json(sim, r)["aif"]["psnr_db"].as_f64().unwrap();
+    let steady = sim("steady", &[]);
+    let flicker = sim("flicker", &["--flicker", "10"]);
+    let gains: Vec<f64> =
+        serde_json::from_str::<Value>(&fs::read_to_string(flicker.join("truth.json")).unwrap())
+            .unwrap()["gains"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|g| g.as_f64().unwrap())
+            .collect();
+    assert_eq!(gains.len(), 30);
+    let base = psnr(&steady, &stack(&steady, "steady_r", &[]));
+    let raw = psnr(&flicker, &stack(&flicker, "raw", &[]));
+    for (name, extra) in [
+        ("auto", vec!["--align-exposure"]),
+        ("none", vec!["--align", "none", "--align-exposure"]),
+    ] {
+        let out = stack(&flicker, name, &extra);
+        let fixed = psnr(&flicker, &out);
+        assert!(
+            fixed > raw + 5.0 && fixed > base - 1.5,
+            "{name}: {fixed} dB against {raw} uncorrected, {base} steady"
+        );
+        let s = summary(&out);
+        assert_eq!(s["alignment"]["exposure"], true);
+        let a: Value =
+            serde_json::from_str(&fs::read_to_string(out.join("align.json")).unwrap()).unwrap();
+        // The gain that undoes plane k's flicker at mid-grey.
+        for k in [0usize, 7, 22, 29] {
+            let p = &a["planes"][k];
+            let (g, o) = (p["gain"].as_f64().unwrap(), p["offset"].as_f64().unwrap());
+            let corrected = (g * 128.0 * gains[k] + o) / 128.0;
+            assert!(
+                (corrected - 1.0).abs() < 0.03,
+                "plane {k}: {g} {o}, gain {}",
+                gains[k]
+            );
+        }
+    }
+    // With a warp too.
+    let both = sim(
+        "both",
+        &["--flicker", "10", "--breathing", "0.5", "--drift", "1"],
+    );
+    let moving = sim("moving", &["--breathing", "0.5", "--drift", "1"]);
+    let warped = psnr(&both, &stack(&both, "both_r", &["--align-exposure"]));
+    let unflickered = psnr(&moving, &stack(&moving, "moving_r", &[]));
+    let uncorrected = psnr(&both, &stack(&both, "both_raw", &[]));
+    assert!(
+        warped > uncorrected + 3.0 && warped > unflickered - 1.5,
+        "{warped} dB against {uncorrected} uncorrected, {unflickered} without flicker"
+    );
+}
+
 /// A simulated stack that breathes, drifts and turns: `--align auto` (the
 /// default) estimates and warps, recovers the known motion, and beats the
 /// unaligned AIF; a still stack gives `--align none`'s bytes; `align`

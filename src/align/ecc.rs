@@ -494,7 +494,7 @@ pub fn quick_pair(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::align::warp;
     use crate::frame::Frame;

@@ -20,6 +20,7 @@
 //! centres.
 
 pub mod ecc;
+pub mod exposure;
 pub mod gray;
 pub mod warp;
 
@@ -242,6 +243,10 @@ pub struct AlignOptions {
     /// The reference plane k (as the stack numbers its planes);
     /// `None` = the middle plane, N / 2.
     pub reference: Option<usize>,
+    /// Whether each frame's brightness is matched to the reference plane's
+    /// before stacking (`--align-exposure`, [`exposure`]).
+    #[serde(default)]
+    pub exposure: bool,
 }
 
 impl Default for AlignOptions {
@@ -250,6 +255,7 @@ impl Default for AlignOptions {
             mode: AlignMode::Auto,
             model: AlignModel::Similarity,
             reference: None,
+            exposure: false,
         }
     }
 }
@@ -271,6 +277,12 @@ pub struct PlaneAlignment {
     /// Why the plane could not be aligned to its neighbour (it took the
     /// neighbour's transform); `None` when it was.
     pub failure: Option<String>,
+    /// With `--align-exposure`: the brightness correction
+    /// `ref ≈ gain·v + offset` (offset in 8-bit units, [`exposure`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub offset: Option<f64>,
 }
 
 /// A stack's alignment: the content of `align.json`.
@@ -303,6 +315,23 @@ impl Alignment {
         }
     }
 
+    /// Plane k's exposure correction, if one was estimated.
+    pub fn exposure(&self, plane: usize) -> Option<exposure::Exposure> {
+        let p = self.planes.get(plane)?;
+        Some(exposure::Exposure {
+            gain: p.gain?,
+            offset: p.offset?,
+        })
+    }
+
+    /// Records every plane's exposure, `exposures[k]` for plane k.
+    pub fn set_exposures(&mut self, exposures: &[exposure::Exposure]) {
+        for (p, e) in self.planes.iter_mut().zip(exposures) {
+            p.gain = Some(e.gain);
+            p.offset = Some(e.offset);
+        }
+    }
+
     /// Every plane still (identity), as `auto` records a stack it could not
     /// align.
     pub fn still(width: u32, height: u32, n: usize, plane_of: &dyn Fn(usize) -> usize) -> Self {
@@ -316,6 +345,8 @@ impl Alignment {
                 score: 0.0,
                 converged: false,
                 failure: Some("not aligned".into()),
+                gain: None,
+                offset: None,
             })
             .collect();
         planes.sort_by_key(|p| p.plane);
@@ -541,6 +572,8 @@ pub fn estimate(
             score,
             converged,
             failure,
+            gain: None,
+            offset: None,
         }
     };
     entries[i_ref] = Some(entry(i_ref, &Transform::IDENTITY, 1.0, true, None));

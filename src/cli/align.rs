@@ -65,6 +65,7 @@ pub fn run(args: AlignArgs) -> Result<()> {
         mode: align::AlignMode::On,
         model: args.align_model,
         reference: args.align_reference,
+        exposure: false,
     };
     let a = align::estimate(&reduced, &plane_of, w, h, reduction, &options)?;
     fs::create_dir_all(&args.out)

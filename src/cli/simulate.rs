@@ -67,6 +67,10 @@ pub struct SimulateArgs {
         allow_hyphen_values = true
     )]
     pub rotation: f64,
+    /// Flicker: each plane's frame is brightened by a random gain within
+    /// ±PCT % (seeded; the middle plane keeps its brightness).
+    #[arg(long, value_name = "PCT", default_value_t = 0.0)]
+    pub flicker: f64,
     #[arg(long, short, value_name = "DIR")]
     pub out: PathBuf,
 }
@@ -121,10 +125,14 @@ pub fn run(args: SimulateArgs) -> Result<()> {
         ("--breathing", args.breathing, 10.0),
         ("--drift", args.drift, 100.0),
         ("--rotation", args.rotation, 10.0),
+        ("--flicker", args.flicker, 50.0),
     ] {
         if !(v.is_finite() && v.abs() <= limit) {
             bail!("{name} must be within ±{limit}, got {v}");
         }
+    }
+    if args.flicker != 0.0 {
+        sim::apply_flicker(&mut stack, args.flicker.abs(), cfg.seed)?;
     }
     if args.breathing != 0.0 || args.drift != 0.0 || args.rotation != 0.0 {
         sim::apply_motion(&mut stack, args.breathing, args.drift, args.rotation)?;

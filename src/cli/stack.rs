@@ -102,6 +102,11 @@ pub struct StackFlags {
     /// in summary.json and align.json; coordinates stay the reference's).
     #[arg(long)]
     pub crop: bool,
+    /// Matches every frame's brightness (gain and offset) to the reference
+    /// plane's before stacking, for light that flickers or drifts over the
+    /// sweep (recorded in align.json).
+    #[arg(long)]
+    pub align_exposure: bool,
     /// How depth.tif is regularised: edge-aware fills texture-less areas
     /// from trusted neighbours along the AIF and keeps edges (depth_raw.tif,
     /// mask.png and depth_color.png beside it); none writes the paper's
@@ -144,6 +149,7 @@ impl StackFlags {
                 mode: self.align,
                 model: self.align_model,
                 reference: self.align_reference,
+                exposure: self.align_exposure,
             },
             crop: self.crop,
             depth_filter: self.depth_filter,
@@ -464,13 +470,15 @@ pub fn stack_to_dir_with(
     // move), frames are pushed as they come.
     let mode = align::effective_mode(opts.align.mode, n, config.width, config.height);
     let estimating = mode != AlignMode::None;
-    let push_now = mode != AlignMode::On;
+    // Frames whose brightness is matched wait for the reference's.
+    let exposure = opts.align.exposure && n >= 2;
+    let push_now = mode != AlignMode::On && !exposure;
     // Whether the frames are still pushed as they come (`auto` stops once
     // its first pair moves).
     let mut speculate = true;
     let reduction = align::reduction_for(config.width, config.height);
     let quick_reduction = align::quick_reduction_for(config.width, config.height);
-    let keep = (estimating && frame_bytes(&first) <= KEEP_FRAME_BYTES)
+    let keep = ((estimating || exposure) && frame_bytes(&first) <= KEEP_FRAME_BYTES)
         || (opts.fusion == Fusion::Depth
             && n.saturating_mul(frame_bytes(&first)) <= KEEP_SWEEP_BYTES);
     let mut reduced = Vec::new();
@@ -494,7 +502,7 @@ pub fn stack_to_dir_with(
                 label,
             ));
         }
-        if estimating {
+        if estimating || exposure {
             // `auto` first takes a quick look at small planes. The
             // estimation's planes are made here from frames that are not
             // kept, and only when needed from kept ones: most stacks `auto`
@@ -559,7 +567,7 @@ pub fn stack_to_dir_with(
         quick_shift = Some(shift);
     }
     let still = quick_shift.is_some_and(|s| s < align::PAIR_DEADBAND_PX);
-    let alignment = if estimating && !still {
+    let mut alignment = if estimating && !still {
         let t = Instant::now();
         if keep {
             reduced = kept_frames
@@ -575,7 +583,6 @@ pub fn stack_to_dir_with(
             reduction,
             &opts.align,
         );
-        drop(reduced);
         align_time += t.elapsed();
         let a = match estimated {
             Ok(a) => a,
@@ -603,8 +610,65 @@ pub fn stack_to_dir_with(
         && alignment
             .as_ref()
             .is_some_and(|a| mode == AlignMode::On || a.moves());
-    if warped {
-        let a = alignment.as_ref().expect("estimated");
+    let estimated = alignment.is_some();
+    // The brightness of every frame matched to the reference plane's, on
+    // the estimation's planes seen through the transforms the warp uses.
+    let luts = if exposure {
+        let t = Instant::now();
+        if reduced.is_empty() {
+            reduced = kept_frames
+                .par_iter()
+                .map(|f| align::reduce(f, reduction))
+                .collect();
+        }
+        let k_ref = match &alignment {
+            Some(a) => a.reference,
+            None => opts.align.reference.unwrap_or(n / 2),
+        };
+        let i_ref = (0..n)
+            .find(|&i| plane_of(i) == k_ref)
+            .ok_or(Error::PlaneOutOfRange {
+                plane: k_ref,
+                planes: n,
+            })?;
+        let transforms: Vec<align::Transform> = (0..n)
+            .map(|i| match alignment.as_ref().filter(|_| warped) {
+                Some(a) => a.transform(plane_of(i)),
+                None => align::Transform::IDENTITY,
+            })
+            .collect();
+        let (found, failed) = align::exposure::estimate(&reduced, &transforms, i_ref, reduction);
+        for i in failed {
+            eprintln!(
+                "warning: plane {}: its brightness could not be matched to the reference's; it keeps its own",
+                plane_of(i)
+            );
+        }
+        let mut by_plane = vec![align::exposure::Exposure::IDENTITY; n];
+        for (i, e) in found.into_iter().enumerate() {
+            by_plane[plane_of(i)] = e;
+        }
+        let a = alignment.get_or_insert_with(|| {
+            // No transform was estimated: align.json records the exposure
+            // alone, every plane where it is.
+            let mut a = align::Alignment::still(config.width, config.height, n, &plane_of);
+            a.reference = k_ref;
+            a.planes.iter_mut().for_each(|p| p.failure = None);
+            a
+        });
+        a.set_exposures(&by_plane);
+        align_time += t.elapsed();
+        Some(
+            by_plane
+                .iter()
+                .map(|e| align::exposure::ExposureLut::new(*e, config.format))
+                .collect::<Vec<_>>(),
+        )
+    } else {
+        None
+    };
+    drop(reduced);
+    if warped || luts.is_some() {
         if push_now && stacker.planes_pushed() > 0 {
             // `auto` pushed frames as they were: that sweep is dropped.
             let t = Instant::now();
@@ -618,6 +682,20 @@ pub fn stack_to_dir_with(
             "aligning",
             &mut |i, label, f| {
                 let t = Instant::now();
+                // The brightness first, then the geometry; a kept frame is
+                // corrected in place, for the fusion.
+                if let Some(l) = &luts {
+                    l[plane_of(i)].apply(f);
+                }
+                let Some(a) = alignment.as_ref().filter(|_| warped) else {
+                    align_time += t.elapsed();
+                    let t = Instant::now();
+                    stacker
+                        .push(&*f, plane_of(i))
+                        .map_err(|e| frame_error(e, label))?;
+                    compute += t.elapsed();
+                    return Ok(());
+                };
                 warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
                 align_time += t.elapsed();
                 let t = Instant::now();
@@ -660,7 +738,11 @@ pub fn stack_to_dir_with(
             &mut decode,
             "fusing",
             &mut |i, label, f| {
-                // Kept frames were warped in place by the warp pass.
+                // Kept frames were corrected and warped in place by the
+                // warp pass.
+                if let Some(l) = luts.as_ref().filter(|_| !keep) {
+                    l[plane_of(i)].apply(f);
+                }
                 let f = match alignment.as_ref().filter(|_| warped && !keep) {
                     Some(a) => {
                         warp_plane(a, plane_of(i), f, &mut out)
@@ -697,7 +779,7 @@ pub fn stack_to_dir_with(
     // `auto` left as it was gets exactly the outputs it got before.
     let align_json = alignment
         .as_ref()
-        .filter(|_| warped || mode == AlignMode::On);
+        .filter(|_| warped || mode == AlignMode::On || exposure);
     let summary = Summary {
         width: result.width,
         height: result.height,
@@ -722,12 +804,16 @@ pub fn stack_to_dir_with(
             mode: opts.align.mode,
             model: opts.align.model,
             reference_requested: opts.align.reference,
+            exposure: opts.align.exposure,
             crop_requested: opts.crop,
             reference: alignment.as_ref().map(|a| a.reference),
-            estimated: alignment.is_some(),
+            estimated,
             quick_pair_shift_px: quick_shift,
             warped,
-            max_corner_shift_px: alignment.as_ref().map(|a| a.max_corner_shift_px),
+            max_corner_shift_px: alignment
+                .as_ref()
+                .filter(|_| estimated)
+                .map(|a| a.max_corner_shift_px),
             failed_planes: alignment
                 .iter()
                 .flat_map(|a| a.planes.iter().filter(|p| p.failure.is_some()))

@@ -583,6 +583,7 @@ fn make_truth(
         depth_um,
         depth_mask,
         transforms: Vec::new(),
+        gains: Vec::new(),
     }
 }
 
@@ -638,6 +639,34 @@ pub fn apply_motion(
         transforms.push(m.m);
     }
     stack.truth.transforms = transforms;
+    Ok(())
+}
+
+/// Flicker (`simulate --flicker PCT`): plane k's frame is brightened by a
+/// gain drawn uniformly from `1 ± pct/100` (seeded; the middle plane, where
+/// the truth images are, keeps gain 1), rounded and clamped as a camera
+/// would; the gains are recorded in `truth.gains` (plane order).
+pub fn apply_flicker(stack: &mut SimStack, pct: f64, seed: u64) -> Result<()> {
+    let n = stack.truth.planes;
+    let mut rng = rng::Rng::stream(seed, &[0xf11c]);
+    let gains: Vec<f64> = (0..n)
+        .map(|k| {
+            let g = 1.0 + pct / 100.0 * rng.range(-1.0, 1.0);
+            if k == n / 2 {
+                1.0
+            } else {
+                g
+            }
+        })
+        .collect();
+    for (i, frame) in stack.frames.iter_mut().enumerate() {
+        let e = crate::align::exposure::Exposure {
+            gain: gains[stack.truth.plane_index[i]],
+            offset: 0.0,
+        };
+        crate::align::exposure::ExposureLut::new(e, frame.format()).apply(frame);
+    }
+    stack.truth.gains = gains;
     Ok(())
 }
 

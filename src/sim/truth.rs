@@ -124,6 +124,10 @@ pub struct Truth {
     /// frames do not move.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub transforms: Vec<[[f64; 3]; 2]>,
+    /// Each plane's brightness gain (`simulate --flicker`), plane order;
+    /// empty without flicker.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gains: Vec<f64>,
 }
 
 impl Truth {

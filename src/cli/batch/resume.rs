@@ -79,6 +79,7 @@ fn same_alignment(a: &Value, opts: &StackOptions) -> bool {
         && serde_json::to_value(opts.align.model).ok().as_ref() == Some(&a["model"])
         && a["reference_requested"].as_u64() == opts.align.reference.map(|r| r as u64)
         && a["crop_requested"].as_bool() == Some(opts.crop)
+        && a["exposure"].as_bool().unwrap_or(false) == opts.align.exposure
 }
 
 /// Whether the result was made with `opts`' depth filter (and its
