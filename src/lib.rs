@@ -41,6 +41,7 @@ mod pool;
 pub mod sim;
 mod simd;
 pub mod stack;
+pub mod verify;
 pub mod vision;
 
 pub use error::{Error, Result};

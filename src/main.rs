@@ -89,6 +89,8 @@ enum Command {
     Locate(cli::locate::LocateArgs),
     /// Track a simulated micro hand sweep after sweep (LTPM in a predicted window).
     Track(cli::track::TrackArgs),
+    /// Cross-check the GPU against the CPU on your frames or random stacks, on one adapter or all.
+    Verify(cli::verify::VerifyArgs),
 }
 
 fn main() -> ExitCode {
@@ -130,6 +132,7 @@ fn main() -> ExitCode {
         Command::Setup(args) => cli::setup::run(args),
         Command::Locate(args) => cli::locate::run(args),
         Command::Track(args) => cli::track::run(args),
+        Command::Verify(args) => cli::verify::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,6 @@
 //! The GPU path against the CPU path: integers (index, HEIGHT, peak, AIF) bit
-//! for bit, `depth_um` and `confidence` within the tolerance documented on
-//! [`allfocus::gpu::GpuStacker`]. One shared GpuContext per test binary; with
+//! for bit, `depth_um` and `confidence` within the tolerances of
+//! `allfocus::verify::tolerance` (docs/design.md), through `verify`'s comparer. One shared GpuContext per test binary; with
 //! no adapter every test prints a SKIP line and passes, unless
 //! `ALLFOCUS_REQUIRE_GPU=1` makes a missing adapter fail.
 
@@ -8,8 +8,9 @@ use std::sync::{Arc, OnceLock};
 
 use allfocus::align::warp::{warp, Tables, WarpParams};
 use allfocus::align::Transform;
-use allfocus::focus::{measure_reference, FocusMeasure};
+use allfocus::focus::FocusMeasure;
 use allfocus::gpu::{GpuContext, GpuOptions, GpuStacker, Warper};
+use allfocus::verify::compare_stacks;
 use allfocus::{Backend, FocusParams, Frame, PixelFormat, StackConfig, StackResult, Stacker};
 use proptest::prelude::*;
 
@@ -68,107 +69,26 @@ fn sweep(s: &mut Stacker, frames: &[Frame], order: &[usize]) -> StackResult {
     s.finish().unwrap()
 }
 
-/// Whether the 3-point fit of pixel i at plane k is ill-conditioned: its
-/// denominator `ln l − 2 ln c + ln r` is within rounding of its terms, so a
-/// device rounding a multiply-add or a division differently may move the
-/// offset anywhere in ±½ plane.
-fn ill_conditioned(config: &StackConfig, frames: &[Frame], k: usize, i: usize) -> bool {
-    if k == 0 || k + 1 >= frames.len() {
-        return false;
-    }
-    let (x, y) = (
-        (i % config.width as usize) as u32,
-        (i / config.width as usize) as u32,
-    );
-    let v =
-        |k: usize| measure_reference(&frames[k].view(), config.measure, &config.focus, x, y) as f32;
-    let (l, c, r) = (v(k - 1), v(k), v(k + 1));
-    let (terms, den) = if l > 0.0 && c > 0.0 && r > 0.0 {
-        let (ll, lc, lr) = (l.ln(), c.ln(), r.ln());
-        (ll.abs() + 2.0 * lc.abs() + lr.abs(), ll - 2.0 * lc + lr)
-    } else {
-        (l + 2.0 * c + r, l - 2.0 * c + r)
-    };
-    den.abs() <= 64.0 * f32::EPSILON * terms
-}
-
-/// Integers exactly; `depth_um` within 1e-3·d (½ plane more where the fit is
-/// ill-conditioned) and `confidence` within 1e-5. The error names the first
-/// differing pixels.
+/// Integers exactly, `depth_um` and `confidence` within the library's
+/// tolerances (`allfocus::verify::tolerance`, docs/design.md): the comparer
+/// of `allfocus verify`. The error names the first differing pixels.
 fn compare(
     gpu: &StackResult,
     cpu: &StackResult,
     config: &StackConfig,
     frames: &[Frame],
 ) -> Result<(), String> {
-    let plane_um = config.plane_um();
-    let w = cpu.width as usize;
-    let mut bad = Vec::new();
-    let mut note = |what: &str, i: usize, g: String, c: String| {
-        if bad.len() < 8 {
-            bad.push(format!(
-                "  {what} at (x={}, y={}): gpu {g}, cpu {c}",
-                i % w,
-                i / w
-            ));
-        }
-    };
-    for i in 0..cpu.index.len() {
-        if gpu.index[i] != cpu.index[i] {
-            note(
-                "index",
-                i,
-                gpu.index[i].to_string(),
-                cpu.index[i].to_string(),
-            );
-        }
-        if gpu.height_map[i] != cpu.height_map[i] {
-            note(
-                "HEIGHT",
-                i,
-                gpu.height_map[i].to_string(),
-                cpu.height_map[i].to_string(),
-            );
-        }
-        if gpu.peak[i] != cpu.peak[i] {
-            note("peak", i, gpu.peak[i].to_string(), cpu.peak[i].to_string());
-        }
-        let (gd, cd) = (gpu.depth_um[i], cpu.depth_um[i]);
-        let d_err = (gd - cd).abs();
-        if d_err > 1e-3 * plane_um
-            && !(d_err <= 0.501 * plane_um
-                && ill_conditioned(config, frames, cpu.index[i] as usize, i))
-        {
-            note("depth_um", i, gd.to_string(), cd.to_string());
-        }
-        let (gc, cc) = (gpu.confidence[i], cpu.confidence[i]);
-        if (gc - cc).abs() > 1e-5 {
-            note("confidence", i, gc.to_string(), cc.to_string());
-        }
+    let diffs = compare_stacks(cpu, gpu, config, frames);
+    if diffs.is_empty() {
+        return Ok(());
     }
-    if gpu.aif != cpu.aif {
-        let (g, c) = (gpu.aif.view(), cpu.aif.view());
-        if let Some(i) = (0..cpu.index.len()).find(|&i| g.focus_value(i) != c.focus_value(i)) {
-            note(
-                "AIF",
-                i,
-                format!("{:?}", g.focus_value(i)),
-                format!("{:?}", c.focus_value(i)),
-            );
-        } else {
-            bad.push("  AIF differs (a colour channel)".into());
-        }
-    }
-    if bad.is_empty() {
-        Ok(())
-    } else {
-        Err(format!(
-            "GPU != CPU ({}x{}):\n{}",
-            cpu.width,
-            cpu.height,
-            bad.join("\n")
-        ))
-    }
+    let lines: Vec<String> = diffs.iter().map(|d| format!("  {}", d.mismatch)).collect();
+    Err(format!(
+        "GPU != CPU ({}x{}):\n{}",
+        cpu.width,
+        cpu.height,
+        lines.join("\n")
+    ))
 }
 
 fn check(

@@ -22,6 +22,7 @@ pub mod setup;
 pub mod simulate;
 pub mod stack;
 pub mod track;
+pub mod verify;
 
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
