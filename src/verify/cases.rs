@@ -156,7 +156,7 @@ pub fn random_case(spec: &RandomSpec, i: usize) -> Result<Case> {
     let (w, h) = dims(&mut rng, s);
     let pixels = (w * h) as usize;
     let most = (PIXEL_FRAMES / pixels).clamp(1, 48);
-    let mut n = if i % 11 == 0 {
+    let mut n = if i.is_multiple_of(11) {
         1
     } else {
         2 + below(&mut rng, 47) as usize
