@@ -77,7 +77,8 @@ pub fn run(args: VerifyArgs) -> Result<()> {
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let contexts = match contexts(args.adapter.as_deref()) {
         Ok(c) => c,
-        Err(e) if args.allow_no_gpu && matches!(e, allfocus::Error::NoAdapter(_)) => {
+        // Only a machine without any adapter skips; a name that matches none is an error.
+        Err(e) if args.allow_no_gpu && list_adapters().is_empty() => {
             let reason = super::one_line(&e.to_string());
             eprintln!("skip: {reason}; nothing was verified (--allow-no-gpu)");
             return finish(&args, Report::skipped(&reason));
