@@ -20,15 +20,16 @@
 //!   destruction. Copy what you keep.
 
 use std::cell::RefCell;
-use std::ffi::{c_char, CString};
+use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use crate::acquire::{
     AcquireConfig, BackPressure, Duplicates, OnClose, OutOfRange, Pipeline, Pushed, Results,
     StridedFrame, SweepDirection, SweepEnd, SweepResult,
 };
+use crate::align::table::AlignTable;
 use crate::error::Error;
 use crate::focus::FocusParams;
 use crate::frame::{PixelFormat, Pixels};
@@ -411,26 +412,71 @@ pub unsafe extern "C" fn af_pipeline_create(
     config: *const AfConfig,
     out: *mut *mut AfPipeline,
 ) -> i32 {
+    // SAFETY: forwarded contract.
+    guard(|| unsafe { create(config, None, out) })
+}
+
+/// As `af_pipeline_create`, with every frame warped by its plane's transform
+/// from the alignment table at `table_path` (a UTF-8 path to the JSON that
+/// `allfocus align --calibrate` writes) before it is stacked: the correction
+/// of a focus breathing calibrated once. Output pixels a plane's frame does
+/// not cover repeat the frame's border. Errors: `AF_ERR_OTHER` when the file
+/// cannot be read or is not a valid table, `AF_ERR_INVALID` when its N or
+/// frame size differ from `config`'s.
+///
+/// # Safety
+/// As `af_pipeline_create`; `table_path` must be null or a NUL-terminated
+/// string.
+#[no_mangle]
+pub unsafe extern "C" fn af_pipeline_create_with_align_table(
+    config: *const AfConfig,
+    table_path: *const c_char,
+    out: *mut *mut AfPipeline,
+) -> i32 {
     guard(|| {
-        if out.is_null() {
-            return Err(null("out"));
+        if table_path.is_null() {
+            if !out.is_null() {
+                // SAFETY: checked non-null; the caller guarantees it is writable.
+                unsafe { out.write(std::ptr::null_mut()) };
+            }
+            return Err(null("table_path"));
         }
-        // SAFETY: checked non-null; the caller guarantees it is writable.
-        unsafe { out.write(std::ptr::null_mut()) };
-        // SAFETY: the caller guarantees a non-null config is valid.
-        let config = unsafe { config.as_ref() }.ok_or_else(|| null("config"))?;
-        let pipeline = Pipeline::new(acquire_config(config)?).map_err(fail)?;
-        let handle = Box::new(AfPipeline {
-            consumer: Mutex::new(Consumer {
-                results: pipeline.results(),
-                current: None,
-            }),
-            producer: Mutex::new(pipeline),
-        });
-        // SAFETY: as above.
-        unsafe { out.write(Box::into_raw(handle)) };
-        Ok(AF_OK)
+        // SAFETY: the caller guarantees a NUL-terminated string.
+        let path = unsafe { CStr::from_ptr(table_path) }.to_str();
+        let path = path.map_err(|_| invalid("table_path is not UTF-8".into()))?;
+        let table = AlignTable::load(path).map_err(fail)?;
+        // SAFETY: forwarded contract.
+        unsafe { create(config, Some(Arc::new(table)), out) }
     })
+}
+
+/// # Safety
+/// As `af_pipeline_create`.
+unsafe fn create(
+    config: *const AfConfig,
+    table: Option<Arc<AlignTable>>,
+    out: *mut *mut AfPipeline,
+) -> Result<i32, (i32, String)> {
+    if out.is_null() {
+        return Err(null("out"));
+    }
+    // SAFETY: checked non-null; the caller guarantees it is writable.
+    unsafe { out.write(std::ptr::null_mut()) };
+    // SAFETY: the caller guarantees a non-null config is valid.
+    let config = unsafe { config.as_ref() }.ok_or_else(|| null("config"))?;
+    let mut acquire = acquire_config(config)?;
+    acquire.align_table = table;
+    let pipeline = Pipeline::new(acquire).map_err(fail)?;
+    let handle = Box::new(AfPipeline {
+        consumer: Mutex::new(Consumer {
+            results: pipeline.results(),
+            current: None,
+        }),
+        producer: Mutex::new(pipeline),
+    });
+    // SAFETY: as above.
+    unsafe { out.write(Box::into_raw(handle)) };
+    Ok(AF_OK)
 }
 
 /// Closes the pipeline (see `af_pipeline_close`) and frees it. Null is

@@ -65,7 +65,7 @@ struct Cli {
 enum Command {
     /// Stack one sweep into aif, height, index, depth, confidence and summary.json.
     Stack(cli::stack::StackArgs),
-    /// Align frames to a reference plane (focus breathing, drift, rotation): aligned frames and align.json.
+    /// Align frames to a reference plane (focus breathing, drift, rotation): aligned frames and align.json, or with --calibrate a per-plane table for live --align-table.
     Align(cli::align::AlignArgs),
     /// Stack many sweeps (sub-folders, multi-page TIFFs or a manifest) in parallel; resumable, shardable.
     Batch(cli::batch::BatchArgs),

@@ -522,7 +522,7 @@ fn bad_frames_and_configs_are_typed_errors() {
         },
     ] {
         assert!(
-            matches!(Pipeline::new(bad), Err(Error::InvalidParameter(_))),
+            matches!(Pipeline::new(bad.clone()), Err(Error::InvalidParameter(_))),
             "{bad:?}"
         );
     }
@@ -712,5 +712,88 @@ fn push_does_not_allocate() {
         }
         assert_eq!(allocations() - before, 0, "{policy:?}");
         p.close().unwrap();
+    }
+}
+
+/// Share of pixels inside `rect` whose k* equals `b`'s, and the AIF's PSNR
+/// against `b`'s there, dB.
+fn agreement(a: &StackResult, b: &StackResult, rect: [u32; 4]) -> (f64, f64) {
+    let [x0, y0, w, h] = rect.map(|v| v as usize);
+    let (Pixels::Gray8(pa), Pixels::Gray8(pb)) = (a.aif.pixels(), b.aif.pixels()) else {
+        panic!("8-bit AIFs expected");
+    };
+    let (mut near, mut se) = (0usize, 0f64);
+    for y in y0..y0 + h {
+        for x in x0..x0 + w {
+            let i = y * a.width as usize + x;
+            near += usize::from(a.index[i] == b.index[i]);
+            se += (pa[i] as f64 - pb[i] as f64).powi(2);
+        }
+    }
+    let count = (w * h) as f64;
+    let psnr = 10.0 * (255.0f64.powi(2) / (se / count).max(1e-9)).log10();
+    (near as f64 / count, psnr)
+}
+
+#[test]
+fn a_calibrated_table_undoes_the_breathing_of_every_sweep() {
+    use allfocus::acquire::live::{CameraOptions, SimCamera};
+    use allfocus::align::table::{self, AlignTable};
+    use allfocus::align::AlignOptions;
+    let camera = |breathing_pct| {
+        SimCamera::render(&CameraOptions {
+            size: 128,
+            frame: 1,
+            breathing_pct,
+            ..CameraOptions::default()
+        })
+        .unwrap()
+    };
+    let (still, breathing) = (camera(0.0), camera(1.0));
+    let n = breathing.stack_config().planes;
+    let d = breathing.stack_config().plane_um();
+    // One (up) sweep calibrates the table, as `allfocus align --calibrate`.
+    let sweep: Vec<(Frame, usize)> = (0..n as u64)
+        .map(|i| {
+            let (f, z) = breathing.frame(i);
+            (f.clone(), (z / d).round() as usize)
+        })
+        .collect();
+    let frames: Vec<Frame> = sweep.iter().map(|(f, _)| f.clone()).collect();
+    let a = table::estimate_frames(&frames, &|i| sweep[i].1, &AlignOptions::default()).unwrap();
+    let t = Arc::new(AlignTable::from_alignment(&a).unwrap());
+    assert!(t.max_corner_shift(0) > 5.0, "{}", t.max_corner_shift(0));
+    let run = |camera: &SimCamera, table: Option<Arc<AlignTable>>| {
+        let mut c = camera.acquire_config();
+        c.back_pressure = BackPressure::Block;
+        c.align_table = table;
+        let mut p = Pipeline::new(c).unwrap();
+        // Up, down, up: every sweep after the calibration one too.
+        for i in 0..3 * n as u64 {
+            let (f, z) = camera.frame(i);
+            assert!(matches!(p.push(f, z).unwrap(), Pushed::Queued { .. }));
+        }
+        let closed = p.close().unwrap();
+        assert_eq!(closed.stats.worker_errors, 0);
+        let results: Vec<StackResult> = closed.results.into_iter().map(|r| r.result).collect();
+        assert_eq!(results.len(), 3);
+        results
+    };
+    let truth = run(&still, None);
+    let aligned = run(&breathing, Some(t));
+    let raw = run(&breathing, None);
+    // Inside the rectangle every plane covers (the rest repeats borders).
+    let rect = a.common_rect;
+    for s in 0..3 {
+        let (near_t, psnr_t) = agreement(&aligned[s], &truth[s], rect);
+        let (near_r, psnr_r) = agreement(&raw[s], &truth[s], rect);
+        println!(
+            "sweep {s}: k* agrees on {near_t:.3} with the table, {near_r:.3} without; \
+             AIF PSNR {psnr_t:.1} dB, {psnr_r:.1} dB"
+        );
+        // Measured: 0.92–0.93 and 35 dB with the table, 0.78 and 25 dB
+        // without (128², N = 30, 1 % a plane: corners move by up to 13 px).
+        assert!(near_t > 0.88 && psnr_t > 32.0, "with the table");
+        assert!(near_r < 0.85 && psnr_r < 28.0, "without the table");
     }
 }

@@ -9,13 +9,18 @@
 //! drive's readback would be, into a [`Pipeline`]. The pacer sleeps to within
 //! 60 µs of each frame's deadline and spins the rest, so it costs the CPU
 //! little. Deadlines are absolute: a late frame does not delay the next ones.
+//! With [`CameraOptions::breathing_pct`] the camera's frames breathe (the
+//! same per-plane scale every sweep), for an alignment table
+//! ([`LiveOptions::align_table`]) to correct.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
 use super::{AcquireConfig, BackPressure, Duplicates, Pipeline, Stats, SweepResult};
+use crate::align::table::AlignTable;
 use crate::error::{Error, Result};
 use crate::frame::Frame;
 use crate::sim::{self, Direction, Scene, SimConfig};
@@ -37,6 +42,10 @@ pub struct CameraOptions {
     /// Extra frames at each turnaround, on the end plane (they exercise the
     /// duplicate policy); 0 for none.
     pub turnaround: usize,
+    /// Focus breathing, %: plane k's frame is scaled by
+    /// `(1 + pct/100)^(k − N/2)` about the image centre
+    /// ([`sim::plane_motion`], as `allfocus simulate --breathing`); 0 for none.
+    pub breathing_pct: f64,
 }
 
 impl Default for CameraOptions {
@@ -49,6 +58,7 @@ impl Default for CameraOptions {
             seed: 1,
             vibration_um: 0.1,
             turnaround: 0,
+            breathing_pct: 0.0,
         }
     }
 }
@@ -64,6 +74,12 @@ pub struct SimCamera {
 impl SimCamera {
     /// Renders an up-sweep and a down-sweep (seconds at 512², once).
     pub fn render(opts: &CameraOptions) -> Result<Self> {
+        if !(opts.breathing_pct.is_finite() && opts.breathing_pct.abs() <= 10.0) {
+            return Err(Error::InvalidParameter(format!(
+                "breathing {} % is outside ±10 %",
+                opts.breathing_pct
+            )));
+        }
         let render = |direction| -> Result<(Vec<Frame>, Vec<f32>, StackConfig)> {
             let cfg = SimConfig {
                 scene: opts.scene,
@@ -76,7 +92,10 @@ impl SimCamera {
                 direction,
                 ..SimConfig::default()
             };
-            let stack = sim::render(&cfg)?;
+            let mut stack = sim::render(&cfg)?;
+            if opts.breathing_pct != 0.0 {
+                sim::apply_motion(&mut stack, opts.breathing_pct, 0.0, 0.0)?;
+            }
             let z = stack.truth.plane_z_um.iter().map(|&z| z as f32).collect();
             let config = stack.stack_config();
             Ok((stack.frames, z, config))
@@ -187,6 +206,8 @@ pub struct LiveOptions {
     /// threads never preempt a `push` half-way. Only up to 5000 frames/s:
     /// above, the pacer would spin most of each interval at that priority.
     pub realtime_camera: bool,
+    /// [`crate::acquire::AcquireConfig::align_table`].
+    pub align_table: Option<Arc<AlignTable>>,
 }
 
 impl Default for LiveOptions {
@@ -203,6 +224,7 @@ impl Default for LiveOptions {
             realtime_camera: true,
             snapshots: None,
             snapshot_every_s: 1.0,
+            align_table: None,
         }
     }
 }
@@ -266,6 +288,8 @@ pub struct LiveReport {
     pub back_pressure: BackPressure,
     pub duplicates: Duplicates,
     pub idle_flush: bool,
+    /// Whether frames were warped by an alignment table before stacking.
+    pub aligned: bool,
     /// Whether the camera thread ran at a real-time priority (asked for and
     /// granted: it needs CAP_SYS_NICE or root on Linux).
     pub realtime_camera: bool,
@@ -300,6 +324,7 @@ pub fn run(
     config.back_pressure = opts.back_pressure;
     config.duplicates = opts.duplicates;
     config.idle_flush = opts.idle_flush;
+    config.align_table = opts.align_table.clone();
     if let Some(n) = opts.ring_frames {
         config.ring_frames = n;
     }
@@ -391,6 +416,7 @@ pub fn run(
             back_pressure: opts.back_pressure,
             duplicates: opts.duplicates,
             idle_flush: opts.idle_flush,
+            aligned: opts.align_table.is_some(),
             realtime_camera,
             ring_frames,
             seconds: elapsed,

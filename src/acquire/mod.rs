@@ -21,6 +21,10 @@
 //!    [`Backend`]) and delivers a [`SweepResult`] per sweep, through a bounded
 //!    channel ([`Results`]) or a callback, reusing result buffers
 //!    ([`Stacker::finish_into`]) where it can.
+//!    With [`AcquireConfig::align_table`] (a calibrated [`AlignTable`],
+//!    `allfocus align --calibrate`) each frame is first warped by its
+//!    plane's transform ([`Stacker::push_warped`]), which corrects a focus
+//!    breathing that repeats from sweep to sweep.
 //!
 //! ```
 //! use allfocus::acquire::{AcquireConfig, Pipeline, Pushed, StridedFrame};
@@ -73,6 +77,7 @@ pub use ring::{bytes_per_pixel, StridedFrame};
 pub use segment::{Action, Ended, Segmenter, Skip, Step, SweepDirection, SweepEnd, ZBins};
 pub use worker::global_sharpness;
 
+use crate::align::table::AlignTable;
 use crate::error::{Error, Result};
 use crate::stack::{Backend, StackConfig, StackResult, Stacker};
 use policy::{add, Counters};
@@ -81,7 +86,7 @@ use worker::{Sink, Worker};
 
 /// Everything that defines a [`Pipeline`]. [`AcquireConfig::new`] gives the
 /// defaults listed on each field.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct AcquireConfig {
     /// Frame size and format, N, SWING and the focus measure.
     pub stack: StackConfig,
@@ -118,6 +123,10 @@ pub struct AcquireConfig {
     /// last frames and the finalisation left, which lowers the latency; a
     /// busy worker keeps whole batches.
     pub idle_flush: bool,
+    /// A calibrated alignment table ([`AlignTable`], default `None`): each
+    /// frame is warped by its plane's transform before it is stacked
+    /// ([`Stacker::push_warped`]). Checked against `stack` (N and size).
+    pub align_table: Option<Arc<AlignTable>>,
 }
 
 impl AcquireConfig {
@@ -139,7 +148,14 @@ impl AcquireConfig {
             min_planes: 1,
             on_close: OnClose::Emit,
             idle_flush: true,
+            align_table: None,
         }
+    }
+
+    /// The configuration with frames warped by `table` before stacking.
+    pub fn with_align_table(mut self, table: impl Into<Arc<AlignTable>>) -> Self {
+        self.align_table = Some(table.into());
+        self
     }
 
     /// The z bins of this configuration.
@@ -396,6 +412,7 @@ impl Pipeline {
             config.min_planes,
             hold_back,
             config.idle_flush,
+            config.align_table.clone(),
             sink,
         );
         let handle = std::thread::Builder::new()

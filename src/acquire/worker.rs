@@ -11,6 +11,7 @@ use super::policy::add;
 use super::ring::{Item, Slot};
 use super::segment::{SweepDirection, SweepEnd};
 use super::{Shared, SweepResult};
+use crate::align::table::AlignTable;
 use crate::frame::{FrameView, PixelSlice};
 use crate::stack::{StackResult, Stacker};
 
@@ -85,6 +86,8 @@ pub(crate) struct Worker {
     /// Hold each frame back by one ([`super::Duplicates::KeepSharper`]).
     hold_back: bool,
     idle_flush: bool,
+    /// Warps each frame by its plane's tables before stacking.
+    align_table: Option<Arc<AlignTable>>,
     sink: Sink,
     current: Option<Current>,
     /// A result whose buffers the next finish reuses.
@@ -109,6 +112,7 @@ impl Worker {
         min_planes: usize,
         hold_back: bool,
         idle_flush: bool,
+        align_table: Option<Arc<AlignTable>>,
         sink: Sink,
     ) -> Self {
         Worker {
@@ -117,6 +121,7 @@ impl Worker {
             min_planes,
             hold_back,
             idle_flush,
+            align_table,
             sink,
             current: None,
             spare: None,
@@ -220,7 +225,13 @@ impl Worker {
     /// Feeds one frame to the stacker and returns its buffer to the ring.
     fn stack(&mut self, slot: Slot) {
         let c = &self.shared.counters;
-        match self.stacker.push(&slot.frame, slot.plane) {
+        let pushed = match &self.align_table {
+            None => self.stacker.push(&slot.frame, slot.plane),
+            Some(t) => self
+                .stacker
+                .push_warped(&slot.frame, slot.plane, t.tables(slot.plane)),
+        };
+        match pushed {
             Ok(()) => add(&c.frames_stacked, 1),
             Err(e) => {
                 add(&c.discarded_frames, 1);

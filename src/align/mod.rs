@@ -21,6 +21,7 @@
 
 pub mod ecc;
 pub mod gray;
+pub mod table;
 pub mod warp;
 
 use rayon::prelude::*;

@@ -1,11 +1,14 @@
 //! `allfocus align`: estimates every frame's transform to the reference
 //! plane and writes the aligned frames and `align.json`, as `stack` would
-//! align them before stacking (src/align/mod.rs).
+//! align them before stacking (src/align/mod.rs); with `--calibrate`, the
+//! per-plane table that `live --align-table` applies while streaming
+//! (src/align/table.rs).
 
 use std::fs;
 use std::path::PathBuf;
 
-use allfocus::align::{self, AlignModel, AlignOptions};
+use allfocus::align::table::{self, AlignTable};
+use allfocus::align::{self, AlignModel, AlignOptions, Alignment};
 use allfocus::io::{self, DiscoverOptions, FrameSource};
 use allfocus::PixelFormat;
 use anyhow::{bail, Context, Result};
@@ -17,9 +20,15 @@ pub struct AlignArgs {
     /// multi-page TIFF, in plane order.
     #[arg(value_name = "INPUT", required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Output directory: aligned_NNN.png (.tif for 16-bit) and align.json.
-    #[arg(long, short, value_name = "DIR")]
+    /// Output directory: aligned_NNN.png (.tif for 16-bit) and align.json;
+    /// with --calibrate, the table file.
+    #[arg(long, short, value_name = "DIR|FILE")]
     pub out: PathBuf,
+    /// Write only the per-plane transform table (--out FILE, JSON, with N
+    /// and the frame size) for `live --align-table` and the acquisition API:
+    /// one sweep of any textured target calibrates an objective's breathing.
+    #[arg(long)]
+    pub calibrate: bool,
     /// translation, similarity or affine.
     #[arg(long, value_name = "MODEL", default_value = "similarity")]
     pub align_model: AlignModel,
@@ -38,7 +47,11 @@ pub fn run(args: AlignArgs) -> Result<()> {
     if n < 2 {
         bail!("alignment needs at least 2 frames, got {n}");
     }
-    if args.out.exists() && !args.out.is_dir() {
+    if args.calibrate {
+        if args.out.is_dir() {
+            bail!("--out {}: with --calibrate, --out is the table file, not a directory", args.out.display());
+        }
+    } else if args.out.exists() && !args.out.is_dir() {
         bail!(
             "--out {}: exists and is not a directory",
             args.out.display()
@@ -47,26 +60,29 @@ pub fn run(args: AlignArgs) -> Result<()> {
     let plane_of = |i: usize| if args.descending { n - 1 - i } else { i };
     let frames: Vec<allfocus::Frame> = source.collect::<allfocus::Result<_>>()?;
     let (w, h) = (frames[0].width(), frames[0].height());
-    if let Some(f) = frames.iter().find(|f| (f.width(), f.height()) != (w, h)) {
-        bail!(
-            "frames differ in size: {}x{} and {}x{}",
-            w,
-            h,
-            f.width(),
-            f.height()
-        );
-    }
-    let reduction = align::reduction_for(w, h);
-    let reduced: Vec<_> = frames
-        .par_iter()
-        .map(|f| align::reduce(f, reduction))
-        .collect();
     let options = AlignOptions {
         mode: align::AlignMode::On,
         model: args.align_model,
         reference: args.align_reference,
     };
-    let a = align::estimate(&reduced, &plane_of, w, h, reduction, &options)?;
+    let a = table::estimate_frames(&frames, &plane_of, &options)?;
+    warn_failures(&a);
+    if args.calibrate {
+        let t = AlignTable::from_alignment(&a)?;
+        io::commit_staged(vec![t.stage(&args.out)?], true)?;
+        let shifts: Vec<String> = (0..n)
+            .map(|k| format!("{:.2}", t.max_corner_shift(k)))
+            .collect();
+        say!("max corner shift per plane k = 0..{} (px): {}", n - 1, shifts.join(" "));
+        say!(
+            "calibrated {n} planes of {w}x{h} to plane {} ({:?}): corners move by up to {:.2} px; wrote {}",
+            a.reference,
+            a.model,
+            a.max_corner_shift_px,
+            args.out.display()
+        );
+        return Ok(());
+    }
     fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let digits = n.saturating_sub(1).to_string().len().max(3);
@@ -88,13 +104,6 @@ pub fn run(args: AlignArgs) -> Result<()> {
         &a,
     )?);
     let files = io::commit_staged(staged, false)?;
-    for p in a.planes.iter().filter(|p| p.failure.is_some()) {
-        eprintln!(
-            "warning: plane {} could not be aligned ({})",
-            p.plane,
-            p.failure.as_deref().unwrap_or_default()
-        );
-    }
     say!(
         "aligned {n} planes of {w}x{h} to plane {} ({:?}): corners move by up to {:.2} px",
         a.reference,
@@ -107,4 +116,14 @@ pub fn run(args: AlignArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+fn warn_failures(a: &Alignment) {
+    for p in a.planes.iter().filter(|p| p.failure.is_some()) {
+        eprintln!(
+            "warning: plane {} could not be aligned ({})",
+            p.plane,
+            p.failure.as_deref().unwrap_or_default()
+        );
+    }
 }

@@ -4,9 +4,11 @@
 //! the highest input rate sustained without drops.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use allfocus::acquire::live::{self, CameraOptions, LiveOptions, LiveReport, SimCamera};
+use allfocus::align::table::AlignTable;
 use allfocus::acquire::{BackPressure, Duplicates, SweepResult};
 use anyhow::{bail, Context, Result};
 
@@ -82,6 +84,19 @@ pub struct LiveArgs {
     /// Seed of the simulated scene.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Focus breathing of the simulated objective: plane k's frame is scaled
+    /// by (1 + PCT/100)^(k − N/2) about the centre, every sweep alike.
+    #[arg(
+        long,
+        value_name = "PCT",
+        default_value_t = 0.0,
+        allow_hyphen_values = true
+    )]
+    pub sim_breathing: f64,
+    /// Warp every frame by its plane's transform from this table (`allfocus
+    /// align --calibrate`) before stacking; its N and frame size must match.
+    #[arg(long, value_name = "FILE")]
+    pub align_table: Option<PathBuf>,
     /// Back-pressure policy.
     #[arg(long, value_enum, default_value_t = PolicyArg::DropOldestSweep)]
     pub policy: PolicyArg,
@@ -124,6 +139,12 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
     if !args.sim {
         bail!("only the simulated camera is built in: pass --sim (a real camera feeds the library or its C ABI)");
     }
+    let align_table = match &args.align_table {
+        Some(p) => Some(Arc::new(
+            AlignTable::load(p).with_context(|| format!("--align-table {}", p.display()))?,
+        )),
+        None => None,
+    };
     let camera_opts = CameraOptions {
         size: args.size,
         frame: args.frame,
@@ -131,11 +152,16 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
         seed: args.seed,
         vibration_um: args.vibration,
         turnaround: args.turnaround,
+        breathing_pct: args.sim_breathing,
         ..CameraOptions::default()
     };
     let t = Instant::now();
     let camera = SimCamera::render(&camera_opts).context("rendering the simulated sweeps")?;
     let stack = camera.stack_config();
+    if let (Some(t), Some(p)) = (&align_table, &args.align_table) {
+        t.check(&stack)
+            .with_context(|| format!("--align-table {}", p.display()))?;
+    }
     if !args.json {
         eprintln!(
             "rendered an up- and a down-sweep of {}x{}, {} planes over {} µm in {:.1} s",
@@ -157,6 +183,7 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
         snapshot_every_s: args.snapshot_every,
         idle_flush: !args.no_idle_flush,
         realtime_camera: !args.no_realtime_camera,
+        align_table,
         ..LiveOptions::default()
     };
     if args.find_max_fps {
@@ -265,6 +292,9 @@ fn print_summary(r: &LiveReport) {
         r.latency_ms.max,
         r.warmup_sweeps
     );
+    if r.aligned {
+        say!("frames warped by the alignment table before stacking");
+    }
     say!(
         "push: p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; ring high water {} of {}; camera thread {}",
         r.push_us.p50,
