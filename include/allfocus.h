@@ -349,6 +349,23 @@ int32_t af_config_default(struct AfConfig *config,
 int32_t af_pipeline_create(const struct AfConfig *config, struct AfPipeline **out);
 
 /*
+ As `af_pipeline_create`, with every frame warped by its plane's transform
+ from the alignment table at `table_path` (a UTF-8 path to the JSON that
+ `allfocus align --calibrate` writes) before it is stacked: the correction
+ of a focus breathing calibrated once. Output pixels a plane's frame does
+ not cover repeat the frame's border. Errors: `AF_ERR_OTHER` when the file
+ cannot be read or is not a valid table, `AF_ERR_INVALID` when its N or
+ frame size differ from `config`'s.
+
+ # Safety
+ As `af_pipeline_create`; `table_path` must be null or a NUL-terminated
+ string.
+ */
+int32_t af_pipeline_create_with_align_table(const struct AfConfig *config,
+                                            const char *table_path,
+                                            struct AfPipeline **out);
+
+/*
  Closes the pipeline (see `af_pipeline_close`) and frees it. Null is
  ignored.
 

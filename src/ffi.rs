@@ -434,11 +434,12 @@ pub unsafe extern "C" fn af_pipeline_create_with_align_table(
     out: *mut *mut AfPipeline,
 ) -> i32 {
     guard(|| {
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        // SAFETY: checked non-null; the caller guarantees it is writable.
+        unsafe { out.write(std::ptr::null_mut()) };
         if table_path.is_null() {
-            if !out.is_null() {
-                // SAFETY: checked non-null; the caller guarantees it is writable.
-                unsafe { out.write(std::ptr::null_mut()) };
-            }
             return Err(null("table_path"));
         }
         // SAFETY: the caller guarantees a NUL-terminated string.

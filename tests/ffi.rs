@@ -143,6 +143,9 @@ fn c_example_builds_and_runs() {
     assert!(
         line("create with width 0").starts_with(&format!("create with width 0 -> {AF_ERR_SIZE}"))
     );
+    assert!(line("create with a missing align table").starts_with(&format!(
+        "create with a missing align table -> {AF_ERR_OTHER} (I/O error on no-such-table.json"
+    )));
     assert_eq!(line("done"), "done");
 }
 
@@ -253,5 +256,87 @@ fn gray16_frames_round_trip_through_the_abi() {
         assert_eq!((s.frames_in, s.frames_stacked, s.out_of_range), (11, 10, 1));
         assert_eq!(af_pipeline_poll(p, &mut r), AF_NO_RESULT);
         af_pipeline_destroy(p);
+    }
+}
+
+#[test]
+fn an_align_table_warps_every_frame_before_stacking() {
+    use allfocus::align::table::AlignTable;
+    use allfocus::align::{AlignModel, Transform};
+    let config = default_config();
+    let (w, h, n) = (config.width as usize, config.height as usize, config.planes as usize);
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| std::ffi::CString::new(dir.path().join(name).to_str().unwrap()).unwrap();
+    // Reference pixel x is frame pixel x + 1: an exact one-pixel shift.
+    let shift = |planes: usize| {
+        AlignTable::new(
+            AlignModel::Translation,
+            planes / 2,
+            w as u32,
+            h as u32,
+            vec![Transform::translation(1.0, 0.0); planes],
+        )
+        .unwrap()
+    };
+    shift(n).save(dir.path().join("t.json")).unwrap();
+    shift(n + 1).save(dir.path().join("wrong_n.json")).unwrap();
+    std::fs::write(dir.path().join("corrupt.json"), "{\"format\":").unwrap();
+    // Plane 6 is sharp everywhere, its columns unlike one another.
+    let value = |k: usize, x: usize, y: usize| -> u16 {
+        let amp = if k == 6 { 3000 } else { 100 * k as u16 };
+        20000 + if (x + y) % 2 == 0 { amp } else { 0 } + 7 * x as u16
+    };
+    // SAFETY: valid pointers throughout; each handle is destroyed once.
+    unsafe {
+        let mut p: *mut AfPipeline = ptr::null_mut();
+        let t = path("t.json");
+        assert_eq!(
+            af_pipeline_create_with_align_table(&config, t.as_ptr(), &mut p),
+            AF_OK
+        );
+        let d = config.swing_um / config.planes as f32;
+        let mut buf = vec![0u8; w * h * 2];
+        for k in 0..n {
+            for y in 0..h {
+                for x in 0..w {
+                    buf[(y * w + x) * 2..][..2].copy_from_slice(&value(k, x, y).to_ne_bytes());
+                }
+            }
+            let z = (k as f32 + 0.5) * d;
+            assert_eq!(af_pipeline_push(p, buf.as_ptr(), buf.len(), w * 2, z), AF_OK);
+        }
+        let mut r = std::mem::zeroed::<AfResult>();
+        assert_eq!(af_pipeline_wait(p, 10_000, &mut r), AF_OK);
+        assert_eq!(r.planes_pushed, 10);
+        let aif = std::slice::from_raw_parts(r.aif.cast::<u16>(), w * h);
+        for y in 0..h {
+            for x in 0..w {
+                // The last column repeats the frame's border.
+                assert_eq!(aif[y * w + x], value(6, (x + 1).min(w - 1), y), "({x}, {y})");
+            }
+        }
+        af_pipeline_destroy(p);
+
+        for (name, code, message) in [
+            ("wrong_n.json", AF_ERR_INVALID, "11 planes of 32x24, the stack has 10"),
+            ("corrupt.json", AF_ERR_OTHER, "not an alignment table"),
+            ("missing.json", AF_ERR_OTHER, "I/O error"),
+        ] {
+            let mut p: *mut AfPipeline = 1 as *mut AfPipeline;
+            let t = path(name);
+            assert_eq!(
+                af_pipeline_create_with_align_table(&config, t.as_ptr(), &mut p),
+                code,
+                "{name}"
+            );
+            assert!(p.is_null());
+            assert!(last_error().contains(message), "{name}: {}", last_error());
+        }
+        let mut p: *mut AfPipeline = ptr::null_mut();
+        assert_eq!(
+            af_pipeline_create_with_align_table(&config, ptr::null(), &mut p),
+            AF_ERR_NULL
+        );
+        assert!(last_error().contains("table_path"));
     }
 }

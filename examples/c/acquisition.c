@@ -122,6 +122,10 @@ int main(void) {
     AfPipeline *none = NULL;
     code = af_pipeline_create(&bad, &none);
     printf("create with width 0 -> %d (%s)\n", code, af_last_error());
+    /* A calibrated alignment table (`allfocus align --calibrate FRAMES --out
+     * table.json`) warps each plane's frame before stacking. */
+    code = af_pipeline_create_with_align_table(&config, "no-such-table.json", &none);
+    printf("create with a missing align table -> %d (%s)\n", code, af_last_error());
 
     af_pipeline_destroy(pipeline);
     af_pipeline_destroy(NULL);

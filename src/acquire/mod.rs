@@ -185,6 +185,9 @@ impl AcquireConfig {
                 self.min_planes, self.stack.planes
             )));
         }
+        if let Some(t) = &self.align_table {
+            t.check(&self.stack)?;
+        }
         Ok(())
     }
 }
