@@ -1117,3 +1117,83 @@ fn alignment_recovers_known_motion_and_leaves_still_stacks_alone() {
         serde_json::from_str(&fs::read_to_string(dir.join("align.json")).unwrap()).unwrap();
     assert_eq!(b["planes"][0]["matrix"], a["planes"][0]["matrix"]);
 }
+
+/// `align --calibrate` writes a per-plane table from one sweep; `live
+/// --sim --sim-breathing` streams a breathing camera through it; a table of
+/// another N, a corrupt one, or a directory for --out is one `error:` line.
+#[test]
+fn calibrated_table_drives_live_and_wrong_tables_fail() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = tmp.path().join("sweep");
+    allfocus_ok(&[
+        "simulate", "--size", "96x96", "--frame", "1", "--breathing", "0.5", "--out",
+        path_str(&frames),
+    ]);
+    let table = tmp.path().join("table.json");
+    let o = allfocus_ok(&[
+        "align",
+        "--calibrate",
+        path_str(&frames),
+        "--out",
+        path_str(&table),
+    ]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("max corner shift per plane"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let t: Value = serde_json::from_str(&fs::read_to_string(&table).unwrap()).unwrap();
+    assert_eq!(
+        (&t["format"], &t["planes"], &t["width"], &t["height"]),
+        (
+            &Value::from("allfocus-align-table"),
+            &Value::from(30),
+            &Value::from(96),
+            &Value::from(96)
+        )
+    );
+    assert_eq!(t["matrices"].as_array().unwrap().len(), 30);
+    let live = |frame: &str, table: &Path| {
+        allfocus(&[
+            "live",
+            "--sim",
+            "--size",
+            "96",
+            "--frame",
+            frame,
+            "--sim-breathing",
+            "0.5",
+            "--align-table",
+            path_str(table),
+            "--seconds",
+            "1",
+            "--json",
+        ])
+    };
+    let o = live("1", &table);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["aligned"], true, "{report}");
+    assert!(report["sweeps"].as_u64().unwrap() > 0, "{report}");
+
+    let one_error = |o: &Output, what: &str| {
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        assert!(lines[0].contains(what), "{err}");
+    };
+    // N = 60 against a table of 30 planes.
+    one_error(&live("2", &table), "30 planes of 96x96");
+    let corrupt = tmp.path().join("corrupt.json");
+    fs::write(&corrupt, "{\"format\": \"allfocus-align-table\"").unwrap();
+    one_error(&live("1", &corrupt), "not an alignment table");
+    let o = allfocus(&[
+        "align",
+        "--calibrate",
+        path_str(&frames),
+        "--out",
+        path_str(tmp.path()),
+    ]);
+    one_error(&o, "not a directory");
+}
