@@ -1126,7 +1126,14 @@ fn calibrated_table_drives_live_and_wrong_tables_fail() {
     let tmp = tempfile::tempdir().unwrap();
     let frames = tmp.path().join("sweep");
     allfocus_ok(&[
-        "simulate", "--size", "96x96", "--frame", "1", "--breathing", "0.5", "--out",
+        "simulate",
+        "--size",
+        "96x96",
+        "--frame",
+        "1",
+        "--breathing",
+        "0.5",
+        "--out",
         path_str(&frames),
     ]);
     let table = tmp.path().join("table.json");

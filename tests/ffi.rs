@@ -143,9 +143,11 @@ fn c_example_builds_and_runs() {
     assert!(
         line("create with width 0").starts_with(&format!("create with width 0 -> {AF_ERR_SIZE}"))
     );
-    assert!(line("create with a missing align table").starts_with(&format!(
-        "create with a missing align table -> {AF_ERR_OTHER} (I/O error on no-such-table.json"
-    )));
+    assert!(
+        line("create with a missing align table").starts_with(&format!(
+            "create with a missing align table -> {AF_ERR_OTHER} (I/O error on no-such-table.json"
+        ))
+    );
     assert_eq!(line("done"), "done");
 }
 
@@ -264,9 +266,14 @@ fn an_align_table_warps_every_frame_before_stacking() {
     use allfocus::align::table::AlignTable;
     use allfocus::align::{AlignModel, Transform};
     let config = default_config();
-    let (w, h, n) = (config.width as usize, config.height as usize, config.planes as usize);
+    let (w, h, n) = (
+        config.width as usize,
+        config.height as usize,
+        config.planes as usize,
+    );
     let dir = tempfile::tempdir().unwrap();
-    let path = |name: &str| std::ffi::CString::new(dir.path().join(name).to_str().unwrap()).unwrap();
+    let path =
+        |name: &str| std::ffi::CString::new(dir.path().join(name).to_str().unwrap()).unwrap();
     // Reference pixel x is frame pixel x + 1: an exact one-pixel shift.
     let shift = |planes: usize| {
         AlignTable::new(
@@ -284,7 +291,7 @@ fn an_align_table_warps_every_frame_before_stacking() {
     // Plane 6 is sharp everywhere, its columns unlike one another.
     let value = |k: usize, x: usize, y: usize| -> u16 {
         let amp = if k == 6 { 3000 } else { 100 * k as u16 };
-        20000 + if (x + y) % 2 == 0 { amp } else { 0 } + 7 * x as u16
+        20000 + if (x + y).is_multiple_of(2) { amp } else { 0 } + 7 * x as u16
     };
     // SAFETY: valid pointers throughout; each handle is destroyed once.
     unsafe {
@@ -303,7 +310,10 @@ fn an_align_table_warps_every_frame_before_stacking() {
                 }
             }
             let z = (k as f32 + 0.5) * d;
-            assert_eq!(af_pipeline_push(p, buf.as_ptr(), buf.len(), w * 2, z), AF_OK);
+            assert_eq!(
+                af_pipeline_push(p, buf.as_ptr(), buf.len(), w * 2, z),
+                AF_OK
+            );
         }
         let mut r = std::mem::zeroed::<AfResult>();
         assert_eq!(af_pipeline_wait(p, 10_000, &mut r), AF_OK);
@@ -312,17 +322,25 @@ fn an_align_table_warps_every_frame_before_stacking() {
         for y in 0..h {
             for x in 0..w {
                 // The last column repeats the frame's border.
-                assert_eq!(aif[y * w + x], value(6, (x + 1).min(w - 1), y), "({x}, {y})");
+                assert_eq!(
+                    aif[y * w + x],
+                    value(6, (x + 1).min(w - 1), y),
+                    "({x}, {y})"
+                );
             }
         }
         af_pipeline_destroy(p);
 
         for (name, code, message) in [
-            ("wrong_n.json", AF_ERR_INVALID, "11 planes of 32x24, the stack has 10"),
+            (
+                "wrong_n.json",
+                AF_ERR_INVALID,
+                "11 planes of 32x24, the stack has 10",
+            ),
             ("corrupt.json", AF_ERR_OTHER, "not an alignment table"),
             ("missing.json", AF_ERR_OTHER, "I/O error"),
         ] {
-            let mut p: *mut AfPipeline = 1 as *mut AfPipeline;
+            let mut p: *mut AfPipeline = ptr::dangling_mut();
             let t = path(name);
             assert_eq!(
                 af_pipeline_create_with_align_table(&config, t.as_ptr(), &mut p),

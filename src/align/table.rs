@@ -102,7 +102,7 @@ impl AlignTable {
             .map(|(k, t)| {
                 let [[a, b, _], [d, e, _]] = t.m;
                 let det = a * e - b * d;
-                if !t.is_finite() || !(det.abs() > 1e-9) {
+                if !t.is_finite() || det.abs() <= 1e-9 {
                     return Err(Error::InvalidParameter(format!(
                         "alignment table: plane {k}'s matrix {:?} is not finite or not invertible",
                         t.m
@@ -326,11 +326,19 @@ mod tests {
             ("matrices", serde_json::json!([[[1, 0, 0], [0, 1, 0]]])),
             (
                 "matrices",
-                serde_json::json!([[[0, 0, 0], [0, 0, 0]], [[1, 0, 0], [0, 1, 0]], [[1, 0, 0], [0, 1, 0]]]),
+                serde_json::json!([
+                    [[0, 0, 0], [0, 0, 0]],
+                    [[1, 0, 0], [0, 1, 0]],
+                    [[1, 0, 0], [0, 1, 0]]
+                ]),
             ),
             (
                 "matrices",
-                serde_json::json!([[[1e12, 0, 0], [0, 1, 0]], [[1, 0, 0], [0, 1, 0]], [[1, 0, 0], [0, 1, 0]]]),
+                serde_json::json!([
+                    [[1e12, 0, 0], [0, 1, 0]],
+                    [[1, 0, 0], [0, 1, 0]],
+                    [[1, 0, 0], [0, 1, 0]]
+                ]),
             ),
         ] {
             let mut v = good.clone();
@@ -350,7 +358,9 @@ mod tests {
             AlignTable::load(dir.path().join("missing.json")),
             Err(Error::Io { .. })
         ));
-        let nan = vec![Transform { m: [[f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]] }];
+        let nan = vec![Transform {
+            m: [[f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]],
+        }];
         assert!(AlignTable::new(AlignModel::Similarity, 0, 4, 4, nan).is_err());
     }
 }

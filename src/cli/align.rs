@@ -49,7 +49,10 @@ pub fn run(args: AlignArgs) -> Result<()> {
     }
     if args.calibrate {
         if args.out.is_dir() {
-            bail!("--out {}: with --calibrate, --out is the table file, not a directory", args.out.display());
+            bail!(
+                "--out {}: with --calibrate, --out is the table file, not a directory",
+                args.out.display()
+            );
         }
     } else if args.out.exists() && !args.out.is_dir() {
         bail!(
@@ -73,7 +76,11 @@ pub fn run(args: AlignArgs) -> Result<()> {
         let shifts: Vec<String> = (0..n)
             .map(|k| format!("{:.2}", t.max_corner_shift(k)))
             .collect();
-        say!("max corner shift per plane k = 0..{} (px): {}", n - 1, shifts.join(" "));
+        say!(
+            "max corner shift per plane k = 0..{} (px): {}",
+            n - 1,
+            shifts.join(" ")
+        );
         say!(
             "calibrated {n} planes of {w}x{h} to plane {} ({:?}): corners move by up to {:.2} px; wrote {}",
             a.reference,

@@ -8,8 +8,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use allfocus::acquire::live::{self, CameraOptions, LiveOptions, LiveReport, SimCamera};
-use allfocus::align::table::AlignTable;
 use allfocus::acquire::{BackPressure, Duplicates, SweepResult};
+use allfocus::align::table::AlignTable;
 use anyhow::{bail, Context, Result};
 
 use super::BackendArg;
