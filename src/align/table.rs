@@ -295,8 +295,19 @@ mod tests {
         let t = table(5);
         t.save(&path).unwrap();
         let back = AlignTable::load(&path).unwrap();
-        assert_eq!(back, t);
-        assert_eq!(back.tables(3), t.tables(3));
+        // serde_json may round the last bit of a float it parses.
+        for k in 0..5 {
+            assert!(
+                back.transform(k)
+                    .max_corner_distance(t.transform(k), 32.0, 24.0)
+                    < 1e-9
+            );
+            assert_eq!(back.tables(k), t.tables(k));
+        }
+        assert_eq!(
+            (back.planes(), back.reference(), back.model()),
+            (5, 2, t.model())
+        );
         let stack = StackConfig::new(32, 24, PixelFormat::Gray8, 5);
         back.check(&stack).unwrap();
         for bad in [
