@@ -22,6 +22,7 @@
 pub mod ecc;
 pub mod exposure;
 pub mod gray;
+pub mod table;
 pub mod warp;
 
 use rayon::prelude::*;
