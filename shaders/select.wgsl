@@ -20,6 +20,9 @@
 // All IQM slots of the band.
 @group(0) @binding(4) var<storage, read> iqm: array<u32>;
 @group(0) @binding(5) var<storage, read_write> state: array<vec4<u32>>;
+// Per frame slot, per band row: the span [x0, x1) of pixels the frame covers
+// (`stack::Cover`); outside it the frame's focus value counts as 0.
+@group(0) @binding(6) var<storage, read> cover: array<vec2<u32>>;
 
 // The input pixel (x, y) of frame slot `slot`, as stored in the AIF: grey
 // value, or R | G << 8 | B << 16.
@@ -69,7 +72,10 @@ fn main(@builtin(global_invocation_id) id: vec3<u32>) {
     // masked out.
     for (var f = 0u; f < BATCH; f++) {
         let fp = batch.frames[f];
-        let v = load_iqm(fp.slot, q);
+        let span = cover[fp.slot * band.rows + row];
+        let xs = vec4<u32>(qx * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+        let inside = (xs >= vec4<u32>(span.x)) & (xs < vec4<u32>(span.y));
+        let v = select(vec4<u32>(0u), load_iqm(fp.slot, q), inside);
         let inv = vec4<u32>(fp.inv_plane);
         let is_live = f < batch.count;
         let live = vec4<bool>(is_live);

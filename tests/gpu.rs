@@ -505,8 +505,10 @@ fn warp_gpu_equals_cpu_bit_for_bit() {
 }
 
 /// `Stacker::push_warped` on the GPU (the warp writes each band's frame
-/// slot) equals the GPU fed the CPU warp's frames exactly, and the CPU
-/// backend's `push_warped` within [`compare`]'s tolerance, banded or not.
+/// slot, the selection skips what the frame does not cover) equals the GPU
+/// fed the CPU warp's frames with their covers (`push_prewarped`) exactly,
+/// and the CPU backend's `push_warped` within [`compare`]'s tolerance
+/// (integers exactly), banded or not.
 #[test]
 fn warped_pushes_gpu_equal_cpu() {
     let Some(ctx) = ctx() else { return };
@@ -537,11 +539,27 @@ fn warped_pushes_gpu_equal_cpu() {
                 cpu.push_warped(&fr[k], k, &tables[k]).unwrap();
             }
             let (g, c) = (gpu.finish().unwrap(), cpu.finish().unwrap());
-            let order: Vec<usize> = (0..n).collect();
-            let mut plain = Stacker::with_gpu(config, ctx.clone(), options).unwrap();
-            let want = sweep(&mut plain, &warped, &order);
-            assert_eq!(g, want, "{format:?} {measure:?} {options:?}");
+            let mut pre = Stacker::with_gpu(config, ctx.clone(), options).unwrap();
+            for k in 0..n {
+                pre.push_prewarped(&warped[k], k, &tables[k]).unwrap();
+            }
+            assert_eq!(
+                g,
+                pre.finish().unwrap(),
+                "{format:?} {measure:?} {options:?}"
+            );
             compare(&g, &c, &config, &warped).unwrap();
+            // The uncovered pixels changed the selection; a plain sweep
+            // after the covered one (the slots' covers reset) is the plain
+            // sweep.
+            let order: Vec<usize> = (0..n).collect();
+            let plain = sweep(&mut gpu, &warped, &order);
+            assert_ne!(
+                plain.index, g.index,
+                "{format:?}: the cover changed nothing"
+            );
+            let mut fresh = Stacker::with_gpu(config, ctx.clone(), options).unwrap();
+            assert_eq!(plain, sweep(&mut fresh, &warped, &order), "{format:?}");
         }
         let bands = GpuStacker::new(ctx.clone(), &config, tiny)
             .unwrap()

@@ -157,6 +157,43 @@ impl Tables {
             && u <= (p.src_width as i32 - 1) * ONE
             && v <= (p.src_height as i32 - 1) * ONE
     }
+
+    /// Each output row's covered pixels as one span `[x0, x1)` (`[0, 0]`
+    /// when none), eroded by `margin`: pixel (x, y) is in its row's span
+    /// when every pixel (clamp(x + i), clamp(y + j)), |i|, |j| ≤ `margin`,
+    /// is [`Tables::covered`] (a focus window of that radius, clamped to
+    /// the image as the measures clamp it, sees only covered pixels). The
+    /// tables of an affine map are monotone along a row, so its covered
+    /// pixels are one run; for other tables the span runs from the first
+    /// covered pixel to the last. Written into `out`, one span a row.
+    pub fn coverage(&self, margin: u32, out: &mut Vec<[u32; 2]>) {
+        let (w, h) = (self.params.width as usize, self.params.height as usize);
+        let m = margin as usize;
+        let spans: Vec<[usize; 2]> = (0..h)
+            .map(|y| match (0..w).find(|&x| self.covered(x, y)) {
+                Some(x0) => {
+                    let x1 = (x0..w).rev().find(|&x| self.covered(x, y)).unwrap_or(x0) + 1;
+                    // The window's columns clamp at the image's edges.
+                    let lo = if x0 == 0 { 0 } else { x0 + m };
+                    let hi = if x1 == w { w } else { x1.saturating_sub(m) };
+                    [lo, hi]
+                }
+                None => [0, 0],
+            })
+            .collect();
+        out.clear();
+        out.extend((0..h).map(|y| {
+            let rows = y.saturating_sub(m)..(y + m + 1).min(h);
+            let [lo, hi] = spans[rows]
+                .iter()
+                .fold([0, w], |[a, b], &[c, d]| [a.max(c), b.min(d)]);
+            if lo < hi {
+                [lo as u32, hi as u32]
+            } else {
+                [0, 0]
+            }
+        }));
+    }
 }
 
 /// Fractional bits of the cubic weights: each axis' four sum to 2¹¹.
@@ -454,6 +491,48 @@ mod tests {
         .unwrap();
         assert!(t.covered(0, 1) && !t.covered(0, 0));
         assert!(t.covered(6, 5) && !t.covered(7, 5));
+    }
+
+    /// [`Tables::coverage`] against the per-pixel rule: every pixel of the
+    /// clamped window covered.
+    #[test]
+    fn coverage_spans_equal_the_per_pixel_rule() {
+        let (w, h) = (23usize, 17usize);
+        let transforms = [
+            Transform::IDENTITY,
+            Transform::translation(2.5, -1.0),
+            Transform::about(1.04, 0.05, (0.7, -0.4), (11.0, 8.0)),
+            Transform::about(0.95, -0.2, (-1.3, 2.2), (11.0, 8.0)),
+            Transform::translation(40.0, 0.0),
+        ];
+        for (i, m) in transforms.iter().enumerate() {
+            let params = WarpParams {
+                width: w as u32,
+                height: h as u32,
+                src_width: 21,
+                src_height: 19,
+            };
+            let t = Tables::new(m, params).unwrap();
+            for margin in [0usize, 1, 3] {
+                let mut spans = Vec::new();
+                t.coverage(margin as u32, &mut spans);
+                assert_eq!(spans.len(), h);
+                for y in 0..h {
+                    for x in 0..w {
+                        let want = (0..=2 * margin).all(|j| {
+                            (0..=2 * margin).all(|i| {
+                                let xx = (x + i).saturating_sub(margin).min(w - 1);
+                                let yy = (y + j).saturating_sub(margin).min(h - 1);
+                                t.covered(xx, yy)
+                            })
+                        });
+                        let [x0, x1] = spans[y];
+                        let got = (x0 as usize..x1 as usize).contains(&x);
+                        assert_eq!(got, want, "transform {i} margin {margin} at ({x}, {y})");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

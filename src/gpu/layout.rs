@@ -47,6 +47,23 @@ pub const OUT_FIELDS: u32 = 5;
 /// Marks "no plane of this batch won" in `select.wgsl`.
 pub const NO_SLOT: u32 = u32::MAX;
 
+/// The span of `select.wgsl`'s `cover` that takes in every pixel (a frame
+/// pushed without a [`crate::stack::Cover`]).
+pub const FULL_SPAN: [u32; 2] = [0, u32::MAX];
+
+/// A frame slot's part of `select.wgsl`'s `cover` for `band`: the band's
+/// rows of `cover`, [`FULL_SPAN`] each when it is empty.
+pub fn band_cover<'a>(
+    cover: &'a crate::stack::Cover,
+    band: &BandParams,
+) -> std::borrow::Cow<'a, [[u32; 2]]> {
+    let rows = band.y0 as usize..(band.y0 + band.rows) as usize;
+    match cover.get(rows) {
+        Some(spans) if !cover.is_empty() => std::borrow::Cow::Borrowed(spans),
+        _ => std::borrow::Cow::Owned(vec![FULL_SPAN; band.rows as usize]),
+    }
+}
+
 /// One band of rows as the shaders see it (uniform `band`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]

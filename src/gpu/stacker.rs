@@ -13,7 +13,7 @@ use super::{GpuContext, GpuOptions};
 use crate::align::warp::Tables;
 use crate::error::{Error, Result};
 use crate::frame::{Frame, FrameView};
-use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
+use crate::stack::{Cover, Neighbour, StackConfig, StackResult, SweepEngine};
 
 /// Pushes that may be queued on the device before `push` waits for the oldest.
 const IN_FLIGHT: usize = BATCH;
@@ -118,6 +118,8 @@ struct GpuBand {
     frames: wgpu::Buffer,
     state: wgpu::Buffer,
     out: wgpu::Buffer,
+    /// `select.wgsl`'s `cover`: per frame slot, the band's rows' spans.
+    cover: wgpu::Buffer,
     /// One per frame slot: `iqm.wgsl`'s, or for the other measures
     /// `measure.wgsl`'s point pass.
     iqm_groups: Vec<wgpu::BindGroup>,
@@ -155,6 +157,8 @@ pub struct GpuStacker {
     in_flight: std::collections::VecDeque<wgpu::SubmissionIndex>,
     /// `warp.wgsl` for warped pushes, made at the first.
     warp: Option<WarpStage>,
+    /// The frame slots whose `cover` is not [`FULL_SPAN`] everywhere.
+    covered: [bool; BATCH],
 }
 
 impl GpuStacker {
@@ -259,6 +263,13 @@ impl GpuStacker {
                 let iqm_buf = buffer("iqm", s.iqm, storage);
                 let state = buffer("state", s.state, storage | wgpu::BufferUsages::COPY_DST);
                 let out = buffer("out", s.out, storage | wgpu::BufferUsages::COPY_SRC);
+                let full = vec![FULL_SPAN; BATCH * params.rows as usize];
+                let cover = buffer(
+                    "cover",
+                    full.len() as u64 * 8,
+                    storage | wgpu::BufferUsages::COPY_DST,
+                );
+                queue.write_buffer(&cover, 0, bytemuck::cast_slice(&full));
                 let (slot_bytes, iqm_bytes) =
                     (params.slot_words as u64 * 4, params.iqm_words as u64 * 4);
                 let point_buf = buffer("point", s.point, storage);
@@ -313,6 +324,7 @@ impl GpuStacker {
                         whole(&frames),
                         whole(&iqm_buf),
                         whole(&state),
+                        whole(&cover),
                     ],
                 );
                 let finalize_group = group(
@@ -329,6 +341,7 @@ impl GpuStacker {
                     frames,
                     state,
                     out,
+                    cover,
                     iqm_groups,
                     area_groups,
                     select_group,
@@ -349,9 +362,29 @@ impl GpuStacker {
             scratch: Vec::new(),
             in_flight: Default::default(),
             warp: None,
+            covered: [false; BATCH],
             plan,
             ctx,
         }
+    }
+
+    /// Writes the next frame slot's `cover` in every band; a frame without
+    /// one costs nothing unless the slot's last frame had one.
+    fn write_cover(&mut self, cover: &Cover) {
+        let slot = self.batch.count as usize;
+        if cover.is_empty() && !self.covered[slot] {
+            return;
+        }
+        for b in &self.bands {
+            let rows = b.params.rows as u64;
+            let spans = band_cover(cover, &b.params);
+            self.ctx.queue.write_buffer(
+                &b.cover,
+                slot as u64 * rows * 8,
+                bytemuck::cast_slice(&spans),
+            );
+        }
+        self.covered[slot] = !cover.is_empty();
     }
 
     /// Records the selection pass over the pending batch.
@@ -367,7 +400,14 @@ impl GpuStacker {
         self.batch.count = 0;
     }
 
-    fn push_inner(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) {
+    fn push_inner(
+        &mut self,
+        frame: FrameView<'_>,
+        plane: u32,
+        neighbour: Neighbour,
+        cover: &Cover,
+    ) {
+        self.write_cover(cover);
         let queue = &self.ctx.queue;
         let slot = self.batch.count;
         for b in &self.bands {
@@ -393,9 +433,11 @@ impl GpuStacker {
         &mut self,
         frame: FrameView<'_>,
         tables: &Tables,
+        cover: &Cover,
         plane: u32,
         neighbour: Neighbour,
     ) -> Result<()> {
+        self.write_cover(cover);
         let ctx = self.ctx.clone();
         let stage = match &mut self.warp {
             Some(stage) => stage,
@@ -542,10 +584,16 @@ impl GpuStacker {
 }
 
 impl SweepEngine for GpuStacker {
-    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()> {
+    fn push_covered(
+        &mut self,
+        frame: FrameView<'_>,
+        plane: u32,
+        neighbour: Neighbour,
+        cover: &Cover,
+    ) -> Result<()> {
         let ctx = self.ctx.clone();
         scoped(&ctx.device, "pushing a frame", || {
-            self.push_inner(frame, plane, neighbour)
+            self.push_inner(frame, plane, neighbour, cover)
         })
     }
 
@@ -553,13 +601,14 @@ impl SweepEngine for GpuStacker {
         &mut self,
         frame: FrameView<'_>,
         tables: &Tables,
+        cover: &Cover,
         plane: u32,
         neighbour: Neighbour,
         _scratch: &mut Frame,
     ) -> Result<()> {
         let ctx = self.ctx.clone();
         scoped(&ctx.device, "pushing a warped frame", || {
-            self.push_warped_inner(frame, tables, plane, neighbour)
+            self.push_warped_inner(frame, tables, cover, plane, neighbour)
         })?
     }
 

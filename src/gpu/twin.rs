@@ -14,7 +14,7 @@ use super::layout::*;
 use crate::align::warp::Tables;
 use crate::error::Result;
 use crate::frame::{Frame, FrameView};
-use crate::stack::{Neighbour, StackConfig, StackResult, SweepEngine};
+use crate::stack::{Cover, Neighbour, StackConfig, StackResult, SweepEngine};
 
 mod finalize;
 mod iqm;
@@ -38,6 +38,8 @@ struct TwinBand {
     point: Vec<u32>,
     state: Vec<[u32; 4]>,
     out: Vec<[u32; 4]>,
+    /// `select.wgsl`'s `cover`: per frame slot, the band's rows' spans.
+    cover: Vec<[u32; 2]>,
 }
 
 /// The GPU algorithm run on the CPU through the twins: same plan, same
@@ -65,6 +67,7 @@ impl TwinStacker {
                     point: vec![0; (s.point / 4) as usize],
                     state: vec![[0; 4]; (s.state / 16) as usize],
                     out: vec![[0; 4]; (s.out / 16) as usize],
+                    cover: vec![FULL_SPAN; BATCH * b.rows as usize],
                 }
             })
             .collect();
@@ -91,6 +94,7 @@ impl TwinStacker {
                         &b.frames,
                         &b.iqm,
                         &mut b.state,
+                        &b.cover,
                         qx,
                         row,
                     );
@@ -108,12 +112,16 @@ impl TwinStacker {
         &mut self,
         plane: u32,
         neighbour: Neighbour,
+        cover: &Cover,
         mut fill: impl FnMut(&Plan, &BandParams, &mut [u32]),
     ) -> Result<()> {
         let slot = self.batch.count;
         let p = self.plan.sweep;
         for b in &mut self.bands {
             let bp = b.params;
+            let rows = bp.rows as usize;
+            b.cover[slot as usize * rows..(slot as usize + 1) * rows]
+                .copy_from_slice(&band_cover(cover, &bp));
             let words = &mut b.frames
                 [(slot * bp.slot_words) as usize..((slot + 1) * bp.slot_words) as usize];
             fill(&self.plan, &bp, words);
@@ -153,8 +161,14 @@ impl TwinStacker {
 }
 
 impl SweepEngine for TwinStacker {
-    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()> {
-        self.push_with(plane, neighbour, |plan, bp, words| {
+    fn push_covered(
+        &mut self,
+        frame: FrameView<'_>,
+        plane: u32,
+        neighbour: Neighbour,
+        cover: &Cover,
+    ) -> Result<()> {
+        self.push_with(plane, neighbour, cover, |plan, bp, words| {
             plan.pack_band(bp, frame, bytemuck::cast_slice_mut(words))
         })
     }
@@ -165,13 +179,14 @@ impl SweepEngine for TwinStacker {
         &mut self,
         frame: FrameView<'_>,
         tables: &Tables,
+        cover: &Cover,
         plane: u32,
         neighbour: Neighbour,
         _scratch: &mut Frame,
     ) -> Result<()> {
         let src: Vec<u32> = bytemuck::pod_collect_to_vec(&warp_source(frame));
         let coords = warp_coords(tables);
-        self.push_with(plane, neighbour, |plan, bp, words| {
+        self.push_with(plane, neighbour, cover, |plan, bp, words| {
             let band = plan.warp_band(bp);
             warp_dispatch(&tables.params, &band, &src, &coords, words)
         })
@@ -378,7 +393,8 @@ mod tests {
     }
 
     /// Warped pushes, `warp.wgsl`'s dispatch per band into the frame slot,
-    /// equal the CPU engine fed the CPU warp's frames, banded or not.
+    /// equal the CPU engine fed the CPU warp's frames with the same cover,
+    /// banded or not.
     #[test]
     fn twin_warped_pushes_equal_cpu_warped_frames() {
         use crate::align::warp::{warp, Tables, WarpParams};
@@ -425,10 +441,17 @@ mod tests {
                 } else {
                     Neighbour::Below
                 };
-                twin.push_warped(f.view(), &t, k as u32, nb, &mut scratch)
+                // Odd planes with their cover (margins 0 and 1), even ones
+                // without.
+                let mut cover = Vec::new();
+                if k % 2 == 1 {
+                    t.coverage(k as u32 / 2, &mut cover);
+                }
+                twin.push_warped(f.view(), &t, &cover, k as u32, nb, &mut scratch)
                     .unwrap();
                 let warped = warp(f, &m, w, h).unwrap();
-                cpu.push(warped.view(), k as u32, nb).unwrap();
+                cpu.push_covered(warped.view(), k as u32, nb, &cover)
+                    .unwrap();
             }
             let want = cpu.finish(n as u32).unwrap();
             let got = twin.finish(n as u32).unwrap();

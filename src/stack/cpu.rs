@@ -40,7 +40,7 @@ use kernel::BLOCK;
 use lane::{Lane, Sample};
 use output::{Outputs, Pix};
 
-use super::{Neighbour, StackConfig, StackResult, SweepEngine, SweepParams};
+use super::{Cover, Neighbour, StackConfig, StackResult, SweepEngine, SweepParams};
 use crate::error::Result;
 use crate::focus::FocusMeasure;
 use crate::frame::{luma, Frame, FrameView, PixelFormat, PixelSlice};
@@ -143,23 +143,29 @@ impl SweepEngine for CpuStacker {
         }
     }
 
-    fn push(&mut self, frame: FrameView<'_>, plane: u32, nb: Neighbour) -> Result<()> {
+    fn push_covered(
+        &mut self,
+        frame: FrameView<'_>,
+        plane: u32,
+        nb: Neighbour,
+        cover: &Cover,
+    ) -> Result<()> {
         let w = self.config.width as usize;
         match (&mut self.inner, frame.pixels()) {
             (Inner::Gray8Narrow(e), PixelSlice::Gray8(s)) => {
-                e.push_with(&frame, plane, nb, copy_gray(s, w))
+                e.push_with(&frame, plane, nb, cover, copy_gray(s, w))
             }
             (Inner::Gray8Wide(e), PixelSlice::Gray8(s)) => {
-                e.push_with(&frame, plane, nb, copy_gray(s, w))
+                e.push_with(&frame, plane, nb, cover, copy_gray(s, w))
             }
             (Inner::Gray16(e), PixelSlice::Gray16(s)) => {
-                e.push_with(&frame, plane, nb, copy_gray(s, w))
+                e.push_with(&frame, plane, nb, cover, copy_gray(s, w))
             }
             (Inner::Rgb8Narrow(e), PixelSlice::Rgb8(s)) => {
-                e.push_with(&frame, plane, nb, copy_rgb(s, w, e.simd))
+                e.push_with(&frame, plane, nb, cover, copy_rgb(s, w, e.simd))
             }
             (Inner::Rgb8Wide(e), PixelSlice::Rgb8(s)) => {
-                e.push_with(&frame, plane, nb, copy_rgb(s, w, e.simd))
+                e.push_with(&frame, plane, nb, cover, copy_rgb(s, w, e.simd))
             }
             _ => {
                 return Err(crate::error::Error::FormatMismatch {

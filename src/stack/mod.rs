@@ -355,6 +355,20 @@ impl StackResult {
     }
 }
 
+/// The radius of the focus window whose pixels must all be covered for a
+/// warped frame to take part in a pixel's selection ([`Stacker::push_warped`]):
+/// the rows and columns the measure reads, max(r, 1) + a (docs/design.md,
+/// "Exact semantics").
+pub fn cover_margin(config: &StackConfig) -> u32 {
+    if let Some(m) = std::env::var("ALLFOCUS_COVER_MARGIN")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        return m;
+    }
+    config.focus.dispersion_radius.max(1) + config.focus.area_radius
+}
+
 /// Which backend to run on (also the CLI's `--backend`, through
 /// `clap::ValueEnum` behind the `cli` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -378,22 +392,41 @@ pub struct BackendChoice {
     pub reason: String,
 }
 
+/// Which pixels of a pushed frame take part in the selection: one span
+/// `[x0, x1)` per output row ([`crate::align::warp::Tables::coverage`]), or
+/// empty for all of them. Outside its row's span a frame's focus value is
+/// taken as 0 before the running max (docs/design.md, "Exact semantics").
+pub type Cover = [[u32; 2]];
+
 /// One engine's side of a sweep; [`Stacker`] validates before calling.
 pub(crate) trait SweepEngine: Send {
-    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()>;
-    /// [`SweepEngine::push`] of `frame` warped by `tables` (checked against
-    /// the frame and the sweep); an engine that does not warp on its device
-    /// warps on the CPU into `scratch` ([`crate::align::warp::warp_into`]).
+    fn push(&mut self, frame: FrameView<'_>, plane: u32, neighbour: Neighbour) -> Result<()> {
+        self.push_covered(frame, plane, neighbour, &[])
+    }
+    /// [`SweepEngine::push`] with the frame's [`Cover`] (checked by the
+    /// caller: empty, or one span per row).
+    fn push_covered(
+        &mut self,
+        frame: FrameView<'_>,
+        plane: u32,
+        neighbour: Neighbour,
+        cover: &Cover,
+    ) -> Result<()>;
+    /// [`SweepEngine::push_covered`] of `frame` warped by `tables` (checked
+    /// against the frame and the sweep); an engine that does not warp on
+    /// its device warps on the CPU into `scratch`
+    /// ([`crate::align::warp::warp_into`]).
     fn push_warped(
         &mut self,
         frame: FrameView<'_>,
         tables: &crate::align::warp::Tables,
+        cover: &Cover,
         plane: u32,
         neighbour: Neighbour,
         scratch: &mut Frame,
     ) -> Result<()> {
         crate::align::warp::warp_into(frame, tables, scratch)?;
-        self.push(scratch.view(), plane, neighbour)
+        self.push_covered(scratch.view(), plane, neighbour, cover)
     }
     fn finish(&mut self, planes_pushed: u32) -> Result<StackResult>;
     /// [`SweepEngine::finish`] into an earlier result's buffers, where the
@@ -417,6 +450,8 @@ pub struct Stacker {
     last_plane: Option<usize>,
     /// The CPU warp's output for [`Stacker::push_warped`].
     warp_scratch: Frame,
+    /// The warped frame's [`Cover`].
+    cover: Vec<[u32; 2]>,
 }
 
 impl Stacker {
@@ -490,6 +525,7 @@ impl Stacker {
             pushed_count: 0,
             last_plane: None,
             warp_scratch: Frame::zeros(1, 1, config.format).expect("a 1x1 frame"),
+            cover: Vec::new(),
             config,
         }
     }
@@ -523,8 +559,15 @@ impl Stacker {
     /// the stream's align stage before the focus measure (docs/design.md).
     /// The GPU backend warps on the device (`shaders/warp.wgsl`) straight
     /// into the frame's slot; the CPU backend runs
-    /// [`crate::align::warp::warp_into`]. Both give the same pixels, so the
-    /// result equals pushing [`crate::align::warp::warp`]'s frame.
+    /// [`crate::align::warp::warp_into`]. Both give the same pixels.
+    ///
+    /// A pixel the frame does not cover ([`crate::align::warp::Tables::covered`]),
+    /// or whose focus window (radius [`cover_margin`]) reaches one, takes no
+    /// part in this plane's selection: its focus value counts as 0, so any
+    /// covering plane with a positive focus wins there. Where no plane's
+    /// value is positive (no plane covers the pixel, or all are flat) the
+    /// usual rule holds: the lowest plane pushed, whose AIF pixel is then
+    /// its warp's clamped border. The reference plane covers everything.
     pub fn push_warped<'a>(
         &mut self,
         frame: impl Into<FrameView<'a>>,
@@ -535,13 +578,43 @@ impl Stacker {
         tables.check_frame(&frame)?;
         let p = tables.params;
         let neighbour = self.check(frame, (p.width, p.height), plane)?;
+        tables.coverage(cover_margin(&self.config), &mut self.cover);
         self.engine.push_warped(
             frame,
             tables,
+            &self.cover,
             plane as u32,
             neighbour,
             &mut self.warp_scratch,
         )?;
+        self.pushed_plane(plane);
+        Ok(())
+    }
+
+    /// [`Stacker::push_warped`] of a frame that was warped by `tables`
+    /// already (`warped` is [`crate::align::warp::warp_into`]'s output, of
+    /// the sweep's size): the same result, without warping again.
+    pub fn push_prewarped<'a>(
+        &mut self,
+        warped: impl Into<FrameView<'a>>,
+        plane: usize,
+        tables: &crate::align::warp::Tables,
+    ) -> Result<()> {
+        let warped = warped.into();
+        tables.check()?;
+        let p = tables.params;
+        if (warped.width(), warped.height()) != (p.width, p.height) {
+            return Err(Error::SizeMismatch {
+                want_w: p.width,
+                want_h: p.height,
+                got_w: warped.width(),
+                got_h: warped.height(),
+            });
+        }
+        let neighbour = self.check(warped, (p.width, p.height), plane)?;
+        tables.coverage(cover_margin(&self.config), &mut self.cover);
+        self.engine
+            .push_covered(warped, plane as u32, neighbour, &self.cover)?;
         self.pushed_plane(plane);
         Ok(())
     }
@@ -648,14 +721,32 @@ mod tests {
     use super::*;
     use crate::align::warp::{warp, Tables, WarpParams};
     use crate::align::Transform;
+    use crate::focus::FocusParams;
 
-    /// `push_warped` on the CPU backend equals pushing the CPU warp's frame;
-    /// tables or frames that do not fit the sweep are errors that push
-    /// nothing.
+    /// The obvious rule of [`Stacker::push_warped`]'s cover: every pixel of
+    /// the clamped window of radius [`cover_margin`] covered.
+    pub(crate) fn window_covered(t: &Tables, m: u32, x: u32, y: u32) -> bool {
+        let (w, h, m) = (t.params.width as i64, t.params.height as i64, m as i64);
+        (-m..=m).all(|j| {
+            (-m..=m).all(|i| {
+                let xx = (x as i64 + i).clamp(0, w - 1) as usize;
+                let yy = (y as i64 + j).clamp(0, h - 1) as usize;
+                t.covered(xx, yy)
+            })
+        })
+    }
+
+    /// `push_warped` on the CPU backend equals `push_prewarped` of the CPU
+    /// warp's frame and the reference stacker on the warped frames with
+    /// the uncovered focus values 0; tables or frames that do not fit the
+    /// sweep are errors that push nothing.
     #[test]
-    fn push_warped_on_the_cpu_equals_pushing_the_warped_frame() {
+    fn push_warped_on_the_cpu_equals_the_covered_reference() {
         let (sw, sh, w, h) = (23, 17, 21, 19);
-        let config = StackConfig::new(w, h, PixelFormat::Rgb8, 3);
+        let config = StackConfig::new(w, h, PixelFormat::Rgb8, 3).with_focus(FocusParams {
+            dispersion_radius: 1,
+            area_radius: 2,
+        });
         let frames: Vec<Frame> = (0..3u32)
             .map(|k| {
                 let v = (0..sw * sh * 3).map(|i| ((i * 37 + k * 101) % 251) as u8);
@@ -669,14 +760,31 @@ mod tests {
             src_height: sh,
         };
         let m = |k: usize| Transform::similarity(1.0 + 0.02 * k as f64, 0.01, 1.5, -0.75);
+        let tables: Vec<Tables> = (0..3)
+            .map(|k| Tables::new(&m(k), params).unwrap())
+            .collect();
         let mut warped = Stacker::new(config, Backend::Cpu).unwrap();
-        let mut plain = Stacker::new(config, Backend::Cpu).unwrap();
+        let mut pre = Stacker::new(config, Backend::Cpu).unwrap();
+        let mut plain = Vec::new();
         for (k, f) in frames.iter().enumerate() {
-            let t = Tables::new(&m(k), params).unwrap();
-            warped.push_warped(f, k, &t).unwrap();
-            plain.push(&warp(f, &m(k), w, h).unwrap(), k).unwrap();
+            warped.push_warped(f, k, &tables[k]).unwrap();
+            plain.push(warp(f, &m(k), w, h).unwrap());
+            pre.push_prewarped(&plain[k], k, &tables[k]).unwrap();
         }
-        assert_same(&warped.finish().unwrap(), &plain.finish().unwrap(), "cpu");
+        let got = warped.finish().unwrap();
+        assert_same(&pre.finish().unwrap(), &got, "prewarped");
+        let views: Vec<FrameView<'_>> = plain.iter().map(|f| f.view()).collect();
+        let margin = cover_margin(&config);
+        let want = reference::stack_reference_covered(&config, &views, &|k, x, y| {
+            window_covered(&tables[k], margin, x, y)
+        })
+        .unwrap();
+        assert_same(&got, &want, "reference");
+        assert_ne!(
+            reference::stack_reference(&config, &views).unwrap().index,
+            got.index,
+            "the cover changed nothing"
+        );
         let wrong_out = Tables::new(
             &m(0),
             WarpParams {
@@ -692,6 +800,8 @@ mod tests {
         let mut short = t.clone();
         short.row_v.pop();
         assert!(warped.push_warped(&frames[0], 0, &short).is_err());
+        assert!(warped.push_prewarped(&frames[0], 0, &t).is_err());
+        assert!(warped.push_prewarped(&plain[0], 0, &short).is_err());
         assert_eq!(warped.planes_pushed(), 0);
     }
 }

@@ -9,6 +9,17 @@ use crate::frame::{Frame, FrameView, PixelSlice, Pixels};
 
 /// Stacks `frames[k]` = the frame at plane k, all N planes present.
 pub fn stack_reference(config: &StackConfig, frames: &[FrameView<'_>]) -> Result<StackResult> {
+    stack_reference_covered(config, frames, &|_, _, _| true)
+}
+
+/// [`stack_reference`] where plane k's focus value at (x, y) counts as 0
+/// unless `covered(k, x, y)`: what [`super::Stacker::push_warped`] does
+/// outside a warped frame's cover.
+pub fn stack_reference_covered(
+    config: &StackConfig,
+    frames: &[FrameView<'_>],
+    covered: &dyn Fn(usize, u32, u32) -> bool,
+) -> Result<StackResult> {
     config.validate()?;
     if frames.len() != config.planes {
         return Err(Error::InvalidParameter(format!(
@@ -36,10 +47,17 @@ pub fn stack_reference(config: &StackConfig, frames: &[FrameView<'_>]) -> Result
     let (w, h) = (config.width, config.height);
     let maps: Vec<Vec<u32>> = frames
         .iter()
-        .map(|f| {
+        .enumerate()
+        .map(|(k, f)| {
             (0..h)
                 .flat_map(|y| (0..w).map(move |x| (x, y)))
-                .map(|(x, y)| measure_reference(f, config.measure, &config.focus, x, y))
+                .map(|(x, y)| {
+                    if covered(k, x, y) {
+                        measure_reference(f, config.measure, &config.focus, x, y)
+                    } else {
+                        0
+                    }
+                })
                 .collect()
         })
         .collect();

@@ -52,6 +52,7 @@ pub fn select_invocation(
     frames: &[u32],
     iqm: &[u32],
     state: &mut [[u32; 4]],
+    cover: &[[u32; 2]],
     qx: u32,
     row: u32,
 ) {
@@ -73,7 +74,14 @@ pub fn select_invocation(
         let mut won = NO_SLOT;
         for f in 0..BATCH as u32 {
             let fp = batch.frames[f as usize];
-            let v = load_iqm(band, narrow, iqm, fp.slot, q)[j];
+            let [x0, x1] = cover[(fp.slot * band.rows + row) as usize];
+            let x = qx * 4 + j as u32;
+            let inside = x >= x0 && x < x1;
+            let v = if inside {
+                load_iqm(band, narrow, iqm, fp.slot, q)[j]
+            } else {
+                0
+            };
             let inv = fp.inv_plane;
             let active = f < batch.count;
             let better = (v > best_iqm || (v == best_iqm && inv > best_inv)) && active;

@@ -259,6 +259,13 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         *o = L::from_u32(v);
                     }
                 }
+                // A warped frame's uncovered pixels compete with focus 0.
+                if let Some(&[x0, x1]) = slot.cover.get(y) {
+                    let row = &mut iqm_row[..g.w];
+                    let (x0, x1) = (x0 as usize, (x1 as usize).max(x0 as usize));
+                    row[..x0].fill(L::default());
+                    row[x1..].fill(L::default());
+                }
             }
             // The selection of every frame of the batch.
             let o = (y - self.y0) * wp;
@@ -289,10 +296,13 @@ impl<L: Lane, P: Pix> Band<L, P> {
 
 impl<L: Lane, P: Pix> Band<L, P> {
     /// Whether the hand-written AVX-512 kernels are written for this engine and
-    /// batch: 8-bit grey samples and AIF, the IQM.
+    /// batch: 8-bit grey samples and AIF, the IQM, frames that cover every
+    /// pixel.
     pub(super) fn avx512_applies<S: Sample>(slots: &[Slot<S>]) -> bool {
         let one_byte = std::mem::size_of::<S>() == 1 && std::mem::size_of::<P>() == 1;
-        let iqm_grey = slots.iter().all(|s| s.rgb.is_empty() && s.map.is_empty());
+        let iqm_grey = slots
+            .iter()
+            .all(|s| s.rgb.is_empty() && s.map.is_empty() && s.cover.is_empty());
         one_byte && iqm_grey
     }
 

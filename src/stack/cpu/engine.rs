@@ -10,7 +10,7 @@ use crate::focus::{measure_map, FocusMeasure, FocusParams};
 use crate::frame::{FrameView, PixelFormat};
 use crate::pool::lock;
 use crate::simd::{simd_level, Simd};
-use crate::stack::{height_recip, Neighbour, StackConfig, SweepParams};
+use crate::stack::{height_recip, Cover, Neighbour, StackConfig, SweepParams};
 use crossbeam_channel::{Receiver, Sender};
 use rayon::prelude::*;
 use std::any::Any;
@@ -27,6 +27,8 @@ pub(super) struct Slot<S> {
     pub(super) rgb: Vec<u32>,
     /// The focus value of every pixel, for measures other than IQM (`w` wide).
     pub(super) map: Vec<u32>,
+    /// The frame's [`Cover`]: empty, or one span per image row.
+    pub(super) cover: Vec<[u32; 2]>,
 }
 
 /// All bands and the two batches of one lane/sample/pixel combination.
@@ -129,6 +131,7 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
                     samples: vec![S::default(); g.pw() * g.h],
                     rgb: vec![0; rgb],
                     map: Vec::new(),
+                    cover: Vec::new(),
                 })
                 .collect()
         };
@@ -157,14 +160,22 @@ impl<L: Lane, S: Sample, P: Pix> Engine<L, S, P> {
     /// Copies a frame into the next batch slot; `fill(samples_row, rgb_row, y)`
     /// writes image row y (`w` samples, and `w` packed pixels for RGB).
     /// Hands the batch to the pool when it is full ([`Engine::flush`]).
-    pub(super) fn push_with<F>(&mut self, frame: &FrameView<'_>, plane: u32, nb: Neighbour, fill: F)
-    where
+    pub(super) fn push_with<F>(
+        &mut self,
+        frame: &FrameView<'_>,
+        plane: u32,
+        nb: Neighbour,
+        cover: &Cover,
+        fill: F,
+    ) where
         F: Fn(&mut [S], &mut [u32], usize) + Sync,
     {
         let g = self.g;
         let slot = &mut self.slots[self.filled];
         slot.plane = plane;
         slot.nb = nb;
+        slot.cover.clear();
+        slot.cover.extend_from_slice(cover);
         if self.measure != FocusMeasure::Iqm {
             measure_map(frame, self.measure, &self.focus, &mut slot.map);
         }
