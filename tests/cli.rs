@@ -579,6 +579,69 @@ fn gpu_backend_matches_cpu_when_required() {
     }
 }
 
+/// A moving simulated stack: `--backend gpu` warps on the device in the
+/// stream (`Stacker::push_warped`), `--backend cpu` on the CPU, and with the
+/// stream's own AIF (`--fusion select --depth-filter none`) both write the
+/// same bytes. Skipped where no GPU adapter opens, unless
+/// ALLFOCUS_REQUIRE_GPU=1.
+#[test]
+fn aligned_stack_on_the_gpu_equals_the_cpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("moving");
+    allfocus_ok(&[
+        "simulate",
+        "--scene",
+        "surface",
+        "--size",
+        "96x80",
+        "--frame",
+        "1",
+        "--breathing",
+        "0.5",
+        "--drift",
+        "1",
+        "--rotation",
+        "0.02",
+        "--out",
+        path_str(&sim),
+    ]);
+    let stack = |backend: &str| {
+        let out = tmp.path().join(backend);
+        let o = allfocus(&[
+            "stack",
+            path_str(&sim),
+            "--out",
+            path_str(&out),
+            "--backend",
+            backend,
+            "--align",
+            "on",
+            "--fusion",
+            "select",
+            "--depth-filter",
+            "none",
+        ]);
+        (o, out)
+    };
+    let (o, gpu) = stack("gpu");
+    if !o.status.success() && std::env::var("ALLFOCUS_REQUIRE_GPU").as_deref() != Ok("1") {
+        println!("SKIP: no GPU: {}", String::from_utf8_lossy(&o.stderr));
+        return;
+    }
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, cpu) = stack("cpu");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&gpu)["backend"], "gpu");
+    assert_eq!(summary(&gpu)["alignment"]["warped"], true);
+    for f in ["index.png", "aif.png", "height.png"] {
+        assert_eq!(
+            fs::read(cpu.join(f)).unwrap(),
+            fs::read(gpu.join(f)).unwrap(),
+            "{f}: GPU and CPU agree exactly"
+        );
+    }
+}
+
 #[test]
 fn bench_json_shape() {
     let o = allfocus(&[

@@ -236,3 +236,70 @@ fn track_a_short_simulated_run() {
     let csv = std::fs::read_to_string(out.join("track.csv")).unwrap();
     assert_eq!(csv.lines().count(), 5);
 }
+
+/// `locate` on a `stack --crop` result reports positions in the reference
+/// frame's coordinates: the same tips and sphere, within a pixel, as on the
+/// uncropped result, and the rectangle in locate.json.
+#[test]
+fn locate_on_a_cropped_result_reports_reference_coordinates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("scene");
+    ok(&allfocus(&[
+        "simulate",
+        "--scene",
+        "microhand",
+        "--seed",
+        "2",
+        "--size",
+        "384x384",
+        "--sphere-diameter",
+        "40",
+        "--breathing",
+        "0.3",
+        "--drift",
+        "0.5",
+        "--out",
+        s(&scene),
+    ]));
+    let um = json(&scene.join("truth.json"))["um_per_px"]
+        .as_f64()
+        .unwrap();
+    let located = |name: &str, extra: &[&str]| {
+        let stacked = tmp.path().join(name);
+        let mut args = vec!["stack", s(&scene), "--backend", "cpu", "--out", s(&stacked)];
+        args.extend_from_slice(extra);
+        ok(&allfocus(&args));
+        let out = tmp.path().join(format!("{name}_loc"));
+        let um = um.to_string();
+        ok(&allfocus(&[
+            "locate",
+            s(&stacked),
+            "--um-per-px",
+            &um,
+            "--out",
+            s(&out),
+        ]));
+        (
+            json(&stacked.join("summary.json")),
+            json(&out.join("locate.json")),
+        )
+    };
+    let (_, whole) = located("whole", &[]);
+    let (summary, cropped) = located("cropped", &["--crop"]);
+    let rect = &summary["alignment"]["crop"];
+    assert!(rect[0].as_u64().unwrap() > 0, "{rect}");
+    assert_eq!(&cropped["crop"], rect);
+    assert!(whole.get("crop").is_none());
+    assert_eq!(cropped["width"], summary["width"]);
+    let fingers = |r: &Value| r["fingers"].as_array().unwrap().clone();
+    assert_eq!(fingers(&whole).len(), 2, "{whole}");
+    assert_eq!(fingers(&cropped).len(), 2, "{cropped}");
+    for (a, b) in fingers(&whole).iter().zip(&fingers(&cropped)) {
+        assert_eq!(a["name"], b["name"]);
+        assert!(dist(&a["tip_px"], &b["tip_px"]) < 1.0, "{a} vs {b}");
+        assert!(dist(&a["tip_um"], &b["tip_um"]) < um, "{a} vs {b}");
+    }
+    let (a, b) = (&whole["spheres"][0], &cropped["spheres"][0]);
+    assert!(dist(&a["center_px"], &b["center_px"]) < 1.0, "{a} vs {b}");
+    assert!(dist(&a["center_um"], &b["center_um"]) < um, "{a} vs {b}");
+}

@@ -78,6 +78,8 @@ pub struct LocateArgs {
 /// result folder, its frames in plane order.
 struct Sweep {
     result: StackResult,
+    /// A `stack --crop` result's rectangle of the reference frame.
+    crop: Option<[u32; 4]>,
     frames: Option<Vec<Frame>>,
     geom: Geometry,
     scene: Option<allfocus::sim::Scene>,
@@ -123,7 +125,20 @@ fn load_result_folder(dir: &Path, args: &LocateArgs) -> Result<Sweep> {
         bail!("aif, height and depth in {} differ in size", dir.display());
     }
     let n = depth_um.len();
+    // A `--crop` result: positions go back into the reference frame.
+    let crop = match &summary["alignment"]["crop"] {
+        serde_json::Value::Null => None,
+        rect => Some(
+            serde_json::from_value::<[u32; 4]>(rect.clone())
+                .ok()
+                .filter(|r| (r[2], r[3]) == (w, h))
+                .with_context(|| {
+                    format!("summary.json's crop {rect} is not the {w}x{h} result's rectangle")
+                })?,
+        ),
+    };
     Ok(Sweep {
+        crop,
         result: StackResult {
             width: w,
             height: h,
@@ -189,6 +204,7 @@ fn load_sweep(args: &LocateArgs) -> Result<Sweep> {
     let result = stacker.finish()?;
     Ok(Sweep {
         result,
+        crop: None,
         frames: Some(frames),
         geom: Geometry {
             um_per_px,
@@ -246,6 +262,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
             stack: sweep.stack_ms,
             ..LocateTimings::default()
         },
+        crop: None,
     };
     let mut lines = Vec::new();
     let start = Instant::now();
@@ -338,6 +355,10 @@ pub fn run(args: LocateArgs) -> Result<()> {
     overlay::draw_tips(&mut img, &tips);
     overlay::draw_spheres(&mut img, &report.spheres);
 
+    // The overlay shows the result's pixels; the report the reference's.
+    if let Some(rect) = sweep.crop {
+        report.uncrop(rect);
+    }
     if args.um_per_px.is_none() && sweep.scene.is_none() {
         eprintln!("warning: no --um-per-px given: positions in µm assume 1 µm per pixel");
     }

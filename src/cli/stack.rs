@@ -603,6 +603,10 @@ pub fn stack_to_dir_with(
         && alignment
             .as_ref()
             .is_some_and(|a| mode == AlignMode::On || a.moves());
+    // The GPU warps in the stream (`Stacker::push_warped`); the CPU warps
+    // here, and kept frames become the warped ones.
+    let on_gpu = stacker.backend().backend == Backend::Gpu;
+    let warped_in_place = warped && keep && !on_gpu;
     if warped {
         let a = alignment.as_ref().expect("estimated");
         if push_now && stacker.planes_pushed() > 0 {
@@ -617,12 +621,24 @@ pub fn stack_to_dir_with(
             &mut decode,
             "aligning",
             &mut |i, label, f| {
+                let k = plane_of(i);
+                let tables = plane_tables(a, k, f, &out).map_err(|e| frame_error(e, label))?;
+                if on_gpu {
+                    // Warped on the device, in the stream.
+                    let t = Instant::now();
+                    stacker
+                        .push_warped(&*f, k, &tables)
+                        .map_err(|e| frame_error(e, label))?;
+                    compute += t.elapsed();
+                    return Ok(());
+                }
                 let t = Instant::now();
-                warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
+                align::warp::warp_into(&*f, &tables, &mut out)
+                    .map_err(|e| frame_error(e, label))?;
                 align_time += t.elapsed();
                 let t = Instant::now();
                 stacker
-                    .push(&out, plane_of(i))
+                    .push_prewarped(&out, k, &tables)
                     .map_err(|e| frame_error(e, label))?;
                 compute += t.elapsed();
                 // A kept frame becomes the warped one, for the fusion; its
@@ -660,8 +676,8 @@ pub fn stack_to_dir_with(
             &mut decode,
             "fusing",
             &mut |i, label, f| {
-                // Kept frames were warped in place by the warp pass.
-                let f = match alignment.as_ref().filter(|_| warped && !keep) {
+                // Kept frames were warped in place by the CPU's warp pass.
+                let f = match alignment.as_ref().filter(|_| warped && !warped_in_place) {
                     Some(a) => {
                         warp_plane(a, plane_of(i), f, &mut out)
                             .map_err(|e| frame_error(e, label))?;
@@ -783,14 +799,15 @@ pub fn stack_to_dir_with(
     })
 }
 
-/// Warps frame `f` of plane `plane` into the reference's geometry.
-fn warp_plane(
+/// The warp tables of frame `f` of plane `plane` into `out`'s geometry
+/// (the reference's).
+fn plane_tables(
     a: &align::Alignment,
     plane: usize,
     f: &Frame,
-    out: &mut Frame,
-) -> allfocus::Result<()> {
-    let tables = align::warp::Tables::new(
+    out: &Frame,
+) -> allfocus::Result<align::warp::Tables> {
+    align::warp::Tables::new(
         &a.transform(plane),
         align::warp::WarpParams {
             width: out.width(),
@@ -798,7 +815,17 @@ fn warp_plane(
             src_width: f.width(),
             src_height: f.height(),
         },
-    )?;
+    )
+}
+
+/// Warps frame `f` of plane `plane` into the reference's geometry.
+fn warp_plane(
+    a: &align::Alignment,
+    plane: usize,
+    f: &Frame,
+    out: &mut Frame,
+) -> allfocus::Result<()> {
+    let tables = plane_tables(a, plane, f, out)?;
     align::warp::warp_into(f, &tables, out)
 }
 

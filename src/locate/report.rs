@@ -46,6 +46,12 @@ pub struct LocateReport {
     /// Why something asked for was not found, by kind.
     pub not_found: BTreeMap<String, String>,
     pub timings_ms: LocateTimings,
+    /// The rectangle `[x, y, width, height]` of the reference frame a
+    /// `stack --crop` result holds (absent otherwise): `width` and `height`
+    /// are the result's, every position is in the reference frame's
+    /// coordinates ([`LocateReport::uncrop`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crop: Option<[u32; 4]>,
 }
 
 /// One tip of `locate.json`: the tip and, from LTPM, its evidence.
@@ -101,6 +107,34 @@ pub struct LocateTimings {
 }
 
 impl LocateReport {
+    /// Moves every position found in a result cropped to `rect` (its
+    /// pixels) into the reference frame's coordinates: `rect`'s origin
+    /// added to the pixel positions and lines, times the pixel size to the
+    /// µm ones; records `rect` in [`LocateReport::crop`].
+    pub fn uncrop(&mut self, rect: [u32; 4]) {
+        let (dx, dy) = (rect[0] as f64, rect[1] as f64);
+        let (ux, uy) = (dx * self.um_per_px, dy * self.um_per_px);
+        let px = |p: &mut [f64; 2]| {
+            p[0] += dx;
+            p[1] += dy;
+        };
+        for f in self.fingers.iter_mut().chain(self.pipette.as_mut()) {
+            px(&mut f.tip.tip_px);
+            f.tip.tip_um[0] += ux;
+            f.tip.tip_um[1] += uy;
+            for l in &mut f.lines {
+                px(&mut l.top);
+                px(&mut l.bottom);
+            }
+        }
+        for s in &mut self.spheres {
+            px(&mut s.center_px);
+            s.center_um[0] += ux;
+            s.center_um[1] += uy;
+        }
+        self.crop = Some(rect);
+    }
+
     /// `locate.json`'s bytes: pretty-printed JSON, without a final newline.
     pub fn to_json_pretty(&self) -> Result<Vec<u8>> {
         serde_json::to_vec_pretty(self)

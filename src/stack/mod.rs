@@ -355,20 +355,6 @@ impl StackResult {
     }
 }
 
-/// The radius of the focus window whose pixels must all be covered for a
-/// warped frame to take part in a pixel's selection ([`Stacker::push_warped`]):
-/// the rows and columns the measure reads, max(r, 1) + a (docs/design.md,
-/// "Exact semantics").
-pub fn cover_margin(config: &StackConfig) -> u32 {
-    if let Some(m) = std::env::var("ALLFOCUS_COVER_MARGIN")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
-        return m;
-    }
-    config.focus.dispersion_radius.max(1) + config.focus.area_radius
-}
-
 /// Which backend to run on (also the CLI's `--backend`, through
 /// `clap::ValueEnum` behind the `cli` feature).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -561,13 +547,15 @@ impl Stacker {
     /// into the frame's slot; the CPU backend runs
     /// [`crate::align::warp::warp_into`]. Both give the same pixels.
     ///
-    /// A pixel the frame does not cover ([`crate::align::warp::Tables::covered`]),
-    /// or whose focus window (radius [`cover_margin`]) reaches one, takes no
-    /// part in this plane's selection: its focus value counts as 0, so any
+    /// A pixel the frame does not cover ([`crate::align::warp::Tables::covered`])
+    /// takes no part in this plane's selection: its focus value counts as
+    /// 0 (also for the neighbours' values and the focus sum), so any
     /// covering plane with a positive focus wins there. Where no plane's
     /// value is positive (no plane covers the pixel, or all are flat) the
-    /// usual rule holds: the lowest plane pushed, whose AIF pixel is then
-    /// its warp's clamped border. The reference plane covers everything.
+    /// usual rule holds: the lowest plane pushed wins, its AIF pixel then
+    /// the warp's clamped border. A covered pixel whose focus window
+    /// reaches uncovered ones still competes (docs/design.md, "Exact
+    /// semantics"). The reference plane covers everything.
     pub fn push_warped<'a>(
         &mut self,
         frame: impl Into<FrameView<'a>>,
@@ -578,7 +566,7 @@ impl Stacker {
         tables.check_frame(&frame)?;
         let p = tables.params;
         let neighbour = self.check(frame, (p.width, p.height), plane)?;
-        tables.coverage(cover_margin(&self.config), &mut self.cover);
+        tables.coverage(0, &mut self.cover);
         self.engine.push_warped(
             frame,
             tables,
@@ -612,7 +600,7 @@ impl Stacker {
             });
         }
         let neighbour = self.check(warped, (p.width, p.height), plane)?;
-        tables.coverage(cover_margin(&self.config), &mut self.cover);
+        tables.coverage(0, &mut self.cover);
         self.engine
             .push_covered(warped, plane as u32, neighbour, &self.cover)?;
         self.pushed_plane(plane);
@@ -723,19 +711,6 @@ mod tests {
     use crate::align::Transform;
     use crate::focus::FocusParams;
 
-    /// The obvious rule of [`Stacker::push_warped`]'s cover: every pixel of
-    /// the clamped window of radius [`cover_margin`] covered.
-    pub(crate) fn window_covered(t: &Tables, m: u32, x: u32, y: u32) -> bool {
-        let (w, h, m) = (t.params.width as i64, t.params.height as i64, m as i64);
-        (-m..=m).all(|j| {
-            (-m..=m).all(|i| {
-                let xx = (x as i64 + i).clamp(0, w - 1) as usize;
-                let yy = (y as i64 + j).clamp(0, h - 1) as usize;
-                t.covered(xx, yy)
-            })
-        })
-    }
-
     /// `push_warped` on the CPU backend equals `push_prewarped` of the CPU
     /// warp's frame and the reference stacker on the warped frames with
     /// the uncovered focus values 0; tables or frames that do not fit the
@@ -774,9 +749,8 @@ mod tests {
         let got = warped.finish().unwrap();
         assert_same(&pre.finish().unwrap(), &got, "prewarped");
         let views: Vec<FrameView<'_>> = plain.iter().map(|f| f.view()).collect();
-        let margin = cover_margin(&config);
         let want = reference::stack_reference_covered(&config, &views, &|k, x, y| {
-            window_covered(&tables[k], margin, x, y)
+            tables[k].covered(x as usize, y as usize)
         })
         .unwrap();
         assert_same(&got, &want, "reference");
