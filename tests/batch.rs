@@ -441,6 +441,27 @@ fn resume_after_a_killed_run_gives_the_uninterrupted_outputs() {
     let rep = report(&out.join("batch.json"));
     assert_eq!(rep["counts"]["ok"].as_u64(), Some(names.len() as u64));
     assert_eq!(rep["parameters"]["measure"], "mlap");
+    // Other alignment settings make a result stale too.
+    for flags in [
+        &["--align-model", "translation"][..],
+        &["--align-reference", "2"],
+        &["--crop"],
+        &["--align", "none"],
+    ] {
+        changed.extend(flags.iter().copied());
+        let o = allfocus(&changed);
+        assert!(o.status.success(), "{flags:?}: {}", stderr(&o));
+        let rep = report(&out.join("batch.json"));
+        assert_eq!(
+            rep["counts"]["ok"].as_u64(),
+            Some(names.len() as u64),
+            "{flags:?}"
+        );
+    }
+    let o = allfocus(&changed);
+    assert!(o.status.success());
+    let rep = report(&out.join("batch.json"));
+    assert_eq!(rep["counts"]["skipped"].as_u64(), Some(names.len() as u64));
 }
 
 #[cfg(unix)]

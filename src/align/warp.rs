@@ -517,7 +517,7 @@ mod tests {
                 let mut spans = Vec::new();
                 t.coverage(margin as u32, &mut spans);
                 assert_eq!(spans.len(), h);
-                for y in 0..h {
+                for (y, &[x0, x1]) in spans.iter().enumerate() {
                     for x in 0..w {
                         let want = (0..=2 * margin).all(|j| {
                             (0..=2 * margin).all(|i| {
@@ -526,7 +526,6 @@ mod tests {
                                 t.covered(xx, yy)
                             })
                         });
-                        let [x0, x1] = spans[y];
                         let got = (x0 as usize..x1 as usize).contains(&x);
                         assert_eq!(got, want, "transform {i} margin {margin} at ({x}, {y})");
                     }

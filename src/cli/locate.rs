@@ -6,7 +6,10 @@
 //! simulator folder, whose `truth.json` only supplies the defaults of SWING,
 //! pixel size and sweep direction), or a `stack` result folder (its
 //! `aif.png`, `height.png` and `depth.tif`; LTPM and spheres only, since the
-//! silhouette and template methods need the focal images).
+//! silhouette and template methods need the focal images). A result written
+//! with `--crop` is read with its rectangle (summary.json's
+//! `alignment.crop`): positions are reported in the reference frame's
+//! coordinates, the overlay is the cropped AIF.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -9,8 +9,8 @@ use serde_json::Value;
 use super::discover::StackSpec;
 use crate::cli::stack::StackOptions;
 use allfocus::output::{
-    AIF_PNG, AIF_TIF, CONFIDENCE_TIF, DEPTH_COLOR_PNG, DEPTH_RAW_TIF, DEPTH_TIF, HEIGHT_PNG,
-    INDEX_PNG, MASK_PNG, SUMMARY_JSON,
+    AIF_PNG, AIF_TIF, ALIGN_JSON, CONFIDENCE_TIF, DEPTH_COLOR_PNG, DEPTH_RAW_TIF, DEPTH_TIF,
+    HEIGHT_PNG, INDEX_PNG, MASK_PNG, SUMMARY_JSON,
 };
 
 /// What an earlier run recorded of a stack that is up to date.
@@ -109,6 +109,7 @@ pub fn remove_stale_temps(out: &Path) {
         DEPTH_RAW_TIF,
         MASK_PNG,
         DEPTH_COLOR_PNG,
+        ALIGN_JSON,
         SUMMARY_JSON,
     ] {
         let tmp = tmp_path(&out.join(name));
