@@ -259,12 +259,8 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         *o = L::from_u32(v);
                     }
                 }
-                // A warped frame's uncovered pixels compete with focus 0.
-                if let Some(&[x0, x1]) = slot.cover.get(y) {
-                    let row = &mut iqm_row[..g.w];
-                    let (x0, x1) = (x0 as usize, (x1 as usize).max(x0 as usize));
-                    row[..x0].fill(L::default());
-                    row[x1..].fill(L::default());
+                if !slot.cover.is_empty() {
+                    uncover(&mut iqm_row[..g.w], slot.cover[y]);
                 }
             }
             // The selection of every frame of the batch.
@@ -292,6 +288,17 @@ impl<L: Lane, P: Pix> Band<L, P> {
             }
         }
     }
+}
+
+/// A warped frame's focus row outside its covered span `[x0, x1)` set to 0
+/// (docs/design.md, "Exact semantics", Coverage); out of line, so that the
+/// plain path's loop stays as it was.
+#[cold]
+#[inline(never)]
+fn uncover<L: Lane>(row: &mut [L], [x0, x1]: [u32; 2]) {
+    let (x0, x1) = (x0 as usize, (x1 as usize).max(x0 as usize));
+    row[..x0].fill(L::default());
+    row[x1..].fill(L::default());
 }
 
 impl<L: Lane, P: Pix> Band<L, P> {
