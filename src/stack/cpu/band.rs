@@ -186,6 +186,30 @@ impl<L: Lane, P: Pix> Band<L, P> {
         slots: &[Slot<S>],
         avx512: bool,
     ) {
+        // A batch with a warped frame's cover runs a copy of its own, so
+        // that the plain path's loop stays as it was (it measured 8 % slower
+        // with the cover's test in it).
+        // SAFETY: the caller's contract.
+        unsafe {
+            if slots.iter().any(|s| !s.cover.is_empty()) {
+                self.rows_covered::<S, true>(g, slots, avx512)
+            } else {
+                self.rows_covered::<S, false>(g, slots, avx512)
+            }
+        }
+    }
+
+    /// [`Band::process_rows`]; `COVER`: some frame of the batch has a cover.
+    ///
+    /// # Safety
+    /// `avx512` only on a CPU that reports AVX-512 F and BW.
+    #[inline(always)]
+    unsafe fn rows_covered<S: Sample, const COVER: bool>(
+        &mut self,
+        g: Geometry,
+        slots: &[Slot<S>],
+        avx512: bool,
+    ) {
         let (a, wp, n_ring) = (g.a, g.wp, 2 * g.a as isize + 1);
         let y0 = self.y0 as isize;
         let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
@@ -259,7 +283,7 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         *o = L::from_u32(v);
                     }
                 }
-                if !slot.cover.is_empty() {
+                if COVER && !slot.cover.is_empty() {
                     uncover(&mut iqm_row[..g.w], slot.cover[y]);
                 }
             }
