@@ -668,6 +668,10 @@ pub fn stack_to_dir_with(
         None
     };
     drop(reduced);
+    // The GPU warps in the stream (`Stacker::push_warped`); the CPU warps
+    // here, and kept frames become the warped ones.
+    let on_gpu = stacker.backend().backend == Backend::Gpu;
+    let warped_in_place = warped && keep && !on_gpu;
     if warped || luts.is_some() {
         if push_now && stacker.planes_pushed() > 0 {
             // `auto` pushed frames as they were: that sweep is dropped.
@@ -681,26 +685,37 @@ pub fn stack_to_dir_with(
             &mut decode,
             "aligning",
             &mut |i, label, f| {
+                let k = plane_of(i);
                 let t = Instant::now();
                 // The brightness first, then the geometry; a kept frame is
                 // corrected in place, for the fusion.
                 if let Some(l) = &luts {
-                    l[plane_of(i)].apply(f);
+                    l[k].apply(f);
                 }
                 let Some(a) = alignment.as_ref().filter(|_| warped) else {
                     align_time += t.elapsed();
                     let t = Instant::now();
-                    stacker
-                        .push(&*f, plane_of(i))
-                        .map_err(|e| frame_error(e, label))?;
+                    stacker.push(&*f, k).map_err(|e| frame_error(e, label))?;
                     compute += t.elapsed();
                     return Ok(());
                 };
-                warp_plane(a, plane_of(i), f, &mut out).map_err(|e| frame_error(e, label))?;
+                let tables = plane_tables(a, k, f, &out).map_err(|e| frame_error(e, label))?;
+                if on_gpu {
+                    // Warped on the device, in the stream.
+                    align_time += t.elapsed();
+                    let t = Instant::now();
+                    stacker
+                        .push_warped(&*f, k, &tables)
+                        .map_err(|e| frame_error(e, label))?;
+                    compute += t.elapsed();
+                    return Ok(());
+                }
+                align::warp::warp_into(&*f, &tables, &mut out)
+                    .map_err(|e| frame_error(e, label))?;
                 align_time += t.elapsed();
                 let t = Instant::now();
                 stacker
-                    .push(&out, plane_of(i))
+                    .push_prewarped(&out, k, &tables)
                     .map_err(|e| frame_error(e, label))?;
                 compute += t.elapsed();
                 // A kept frame becomes the warped one, for the fusion; its
@@ -738,12 +753,12 @@ pub fn stack_to_dir_with(
             &mut decode,
             "fusing",
             &mut |i, label, f| {
-                // Kept frames were corrected and warped in place by the
-                // warp pass.
+                // Kept frames were corrected (and, on the CPU, warped) in
+                // place by the warp pass.
                 if let Some(l) = luts.as_ref().filter(|_| !keep) {
                     l[plane_of(i)].apply(f);
                 }
-                let f = match alignment.as_ref().filter(|_| warped && !keep) {
+                let f = match alignment.as_ref().filter(|_| warped && !warped_in_place) {
                     Some(a) => {
                         warp_plane(a, plane_of(i), f, &mut out)
                             .map_err(|e| frame_error(e, label))?;
@@ -869,14 +884,15 @@ pub fn stack_to_dir_with(
     })
 }
 
-/// Warps frame `f` of plane `plane` into the reference's geometry.
-fn warp_plane(
+/// The warp tables of frame `f` of plane `plane` into `out`'s geometry
+/// (the reference's).
+fn plane_tables(
     a: &align::Alignment,
     plane: usize,
     f: &Frame,
-    out: &mut Frame,
-) -> allfocus::Result<()> {
-    let tables = align::warp::Tables::new(
+    out: &Frame,
+) -> allfocus::Result<align::warp::Tables> {
+    align::warp::Tables::new(
         &a.transform(plane),
         align::warp::WarpParams {
             width: out.width(),
@@ -884,7 +900,17 @@ fn warp_plane(
             src_width: f.width(),
             src_height: f.height(),
         },
-    )?;
+    )
+}
+
+/// Warps frame `f` of plane `plane` into the reference's geometry.
+fn warp_plane(
+    a: &align::Alignment,
+    plane: usize,
+    f: &Frame,
+    out: &mut Frame,
+) -> allfocus::Result<()> {
+    let tables = plane_tables(a, plane, f, out)?;
     align::warp::warp_into(f, &tables, out)
 }
 
