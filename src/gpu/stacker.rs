@@ -134,10 +134,9 @@ struct GpuBand {
 /// Integer outputs (index, HEIGHT, peak, AIF) are bit-exact with the CPU
 /// path. `depth_um` and `confidence` use the same f32 formulas, `fast_ln`
 /// included (on lavapipe they come out bit-identical), but a device may round
-/// a division or fuse a multiply-add differently, so the stated tolerance is
-/// `|Δdepth| ≤ 1e-3·d` µm (d = SWING/N) and `|Δconfidence| ≤ 1e-5`; where the
-/// 3-point fit is ill-conditioned (its denominator `ln l − 2 ln c + ln r`
-/// within rounding of 0) the offset may differ by up to the ±½-plane clamp.
+/// a division or fuse a multiply-add differently: their tolerances are
+/// stated once, in [`crate::verify::tolerance`] (and docs/design.md, "Exact
+/// semantics"), with the ill-conditioned 3-point fits they exempt.
 pub struct GpuStacker {
     ctx: Arc<GpuContext>,
     plan: Plan,
