@@ -37,6 +37,7 @@ pub mod hand;
 pub mod io;
 pub mod locate;
 pub mod output;
+pub mod pipeline;
 mod pool;
 pub mod sim;
 mod simd;
@@ -44,6 +45,9 @@ pub mod stack;
 pub mod vision;
 
 pub use error::{Error, Result};
+
+/// The crate's version (the Python package's `__version__`).
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 pub use focus::FocusParams;
 pub use frame::{Frame, FrameView, PixelFormat, PixelSlice, Pixels};
 pub use stack::{Backend, BackendChoice, StackConfig, StackResult, Stacker};

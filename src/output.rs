@@ -63,7 +63,7 @@ pub const SUMMARY_JSON: &str = "summary.json";
 pub const ALIGN_JSON: &str = "align.json";
 
 /// `summary.json`'s `parameters`.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, Serialize)]
 pub struct Parameters {
     pub measure: FocusMeasure,
     pub dispersion_radius: u32,
@@ -80,7 +80,7 @@ pub struct Parameters {
 }
 
 /// `summary.json`'s `alignment`.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, Serialize)]
 pub struct AlignSummary {
     pub mode: AlignMode,
     pub model: AlignModel,
@@ -106,7 +106,7 @@ pub struct AlignSummary {
 }
 
 /// `summary.json`'s `timings`, in seconds.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, Serialize)]
 pub struct Timings {
     /// Estimating the alignment and warping the frames.
     pub align_s: f64,
@@ -128,7 +128,7 @@ pub struct Timings {
 }
 
 /// The content of `summary.json`.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, Serialize)]
 pub struct Summary {
     pub width: u32,
     pub height: u32,
@@ -155,7 +155,7 @@ pub struct Summary {
 }
 
 /// One plane of `summary.json`'s `plane_files`.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Clone, Serialize)]
 pub struct PlaneFile {
     pub plane: usize,
     pub file: String,
