@@ -34,6 +34,23 @@ fn main() -> allfocus::Result<()> {
         backend: Backend::Cpu,
         ..StackOptions::default()
     };
+    // The peak resident size of one run above the resident size before it
+    // (Linux: /proc/self/clear_refs resets the peak).
+    let status = |key: &str| -> Option<u64> {
+        let s = std::fs::read_to_string("/proc/self/status").ok()?;
+        let line = s.lines().find(|l| l.starts_with(key))?;
+        Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+    };
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    let before = status("VmRSS:");
+    std::hint::black_box(stack_frames(
+        Frames::Owned(&frames),
+        InputInfo::default(),
+        &opts,
+    )?);
+    if let (Some(b), Some(a)) = (before, status("VmHWM:")) {
+        println!("peak growth of one run: {} bytes", a.saturating_sub(b));
+    }
     let mut times = Vec::new();
     for _ in 0..runs {
         let t = Instant::now();

@@ -82,6 +82,7 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
 mod colormap;
 mod decode;
 mod encode;
+mod metadata;
 mod source;
 mod staging;
 
@@ -90,6 +91,10 @@ pub use decode::{read_image, read_tiff_f32, tiff_page_count};
 pub use encode::{
     stage_png, stage_tiff, stage_tiff_f32, write_multipage_tiff, write_png, write_tiff,
     write_tiff_f32,
+};
+pub use metadata::{
+    metadata_swing_um, parse_imagej, parse_ome, stack_metadata, tiff_metadata, unit_um,
+    StackMetadata,
 };
 pub use source::{load_frames, FrameSource};
 pub use staging::{commit_staged, stage, stage_bytes, tmp_path, write_atomic, Staged};

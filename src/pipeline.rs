@@ -86,6 +86,8 @@ pub struct Stacked {
     pub alignment: Option<Alignment>,
     /// `summary.json`; `outputs` lists the files [`Stacked::save`] writes.
     pub summary: Summary,
+    /// What the input's file says about the plane step and pixel size.
+    pub metadata: crate::io::StackMetadata,
 }
 
 impl Stacked {
@@ -498,6 +500,7 @@ pub fn stack_frames_with(
         result,
         alignment: align_json,
         summary,
+        metadata: Default::default(),
     };
     stacked.summary.outputs = output_names(&stacked);
     Ok(stacked)
@@ -632,6 +635,7 @@ pub fn finish_streamed(
         result,
         alignment: None,
         summary,
+        metadata: Default::default(),
     };
     stacked.summary.outputs = output_names(&stacked);
     Ok(stacked)

@@ -23,10 +23,17 @@ import resource, sys, numpy as np, allfocus
 frames = np.load(sys.argv[1])
 # Warm the pool and the library, so that the peak is the call's.
 allfocus.stack(frames[:, :64, :64], backend="cpu")
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) * 1024
+# The peak resident size reset (Linux: clear_refs 5), then the call's peak
+# above the resident size before it.
+open("/proc/self/clear_refs", "w").write("5")
+before = status("VmRSS:")
 r = allfocus.stack(frames, backend="cpu")
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print((after - before) * 1024)
+after = status("VmHWM:")
+print(after - before)
 """
 
 

@@ -324,6 +324,16 @@ impl PyStackResult {
         self.with(|s| s.result.planes)
     }
 
+    /// The z-stack's metadata: {"plane_um": …, "um_per_px": …} (None where
+    /// the file is silent; ImageJ and OME-TIFF stacks).
+    #[getter]
+    fn metadata(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+        let text = self
+            .with(|s| serde_json::to_string(&s.metadata))
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        json_loads(py, &text)
+    }
+
     /// summary.json's content as a dict.
     #[getter]
     fn summary(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
@@ -400,10 +410,47 @@ fn stack_paths(
             }
             None => paths,
         };
+        // An ImageJ or OME-TIFF z-stack's plane step and pixel size.
+        let meta = allfocus::io::stack_metadata(&inputs)?;
+        if o.swing_um.is_none() {
+            o.swing_um = allfocus::io::metadata_swing_um(&inputs)?;
+        }
         let (frames, info) = pipeline::load_inputs(&inputs, &discovery)?;
-        pipeline::stack_frames(Frames::Owned(&frames), info, &o)
+        let mut s = pipeline::stack_frames(Frames::Owned(&frames), info, &o)?;
+        s.metadata = meta;
+        Ok(s)
     })?;
     Ok(PyStackResult::new(stacked))
+}
+
+/// The frames of files, a folder or a multi-page TIFF as one (Z, Y, X[, 3])
+/// array in input order, and the z-stack's metadata ({"plane_um",
+/// "um_per_px"}).
+#[pyfunction]
+fn load(
+    py: Python<'_>,
+    paths: Vec<PathBuf>,
+    opts: &Bound<'_, PyDict>,
+) -> PyResult<(Py<PyAny>, Py<PyAny>)> {
+    let (_, discovery) = stack_options(opts)?;
+    let (frames, meta) = compute(py, move || {
+        let inputs = match simulated_stack(&paths)? {
+            Some((frames, _)) => frames,
+            None => paths,
+        };
+        let meta = allfocus::io::stack_metadata(&inputs)?;
+        Ok((pipeline::load_inputs(&inputs, &discovery)?.0, meta))
+    })?;
+    let arrays = frames
+        .iter()
+        .map(|f| frame_array(py, f))
+        .collect::<PyResult<Vec<_>>>()?;
+    let stacked = py
+        .import("numpy")?
+        .call_method1("stack", (arrays,))?
+        .unbind();
+    let meta = serde_json::to_string(&meta).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok((stacked, json_loads(py, &meta)?))
 }
 
 /// The frame files and truth of a folder `allfocus simulate` wrote, as the
@@ -531,6 +578,7 @@ fn _allfocus(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Stacker>()?;
     m.add_function(wrap_pyfunction!(stack_arrays, m)?)?;
     m.add_function(wrap_pyfunction!(stack_paths, m)?)?;
+    m.add_function(wrap_pyfunction!(load, m)?)?;
     m.add_function(wrap_pyfunction!(sim::simulate, m)?)?;
     m.add_function(wrap_pyfunction!(locate::locate_result, m)?)?;
     m.add_function(wrap_pyfunction!(locate::locate_paths, m)?)?;

@@ -291,7 +291,8 @@ pub fn locate_result(
     opts: &Bound<'_, PyDict>,
 ) -> PyResult<String> {
     let o = self::opts(opts)?;
-    let (r, planes, um_per_px) = result.with(|s| (s.result.clone(), s.summary.planes, None::<f64>));
+    let (r, planes, um_per_px) =
+        result.with(|s| (s.result.clone(), s.summary.planes, s.metadata.um_per_px));
     compute(py, move || run(from_result(&r, planes, &o, um_per_px), &o))
 }
 

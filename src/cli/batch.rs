@@ -374,8 +374,18 @@ fn run_one(spec: &StackSpec, ctx: &Ctx) -> Row {
     let out = ctx.out.join(&spec.rel);
     resume::remove_stale_temps(&out);
     let mut row = Row::new(&spec.name, &spec.input, &out, Status::Ok);
+    // A z-stack's metadata (ImageJ, OME-TIFF) gives its SWING unless one was
+    // given: a setting of this stack, for --resume too.
+    let opts = match allfocus::io::metadata_swing_um(&spec.inputs) {
+        Ok(Some(swing)) if ctx.opts.swing_um.is_none() => {
+            let mut o = ctx.opts.clone();
+            o.swing_um = Some(swing);
+            std::borrow::Cow::Owned(o)
+        }
+        _ => std::borrow::Cow::Borrowed(&ctx.opts),
+    };
     if ctx.resume {
-        if let Some(prior) = resume::up_to_date(spec, &out, &ctx.opts) {
+        if let Some(prior) = resume::up_to_date(spec, &out, &opts) {
             row.status = Status::Skipped;
             row.planes = Some(prior.planes);
             row.width = Some(prior.width);
@@ -384,7 +394,7 @@ fn run_one(spec: &StackSpec, ctx: &Ctx) -> Row {
         }
     }
     let start = Instant::now();
-    match stack_to_dir_with(&spec.inputs, &out, &ctx.opts, &ctx.pipeline) {
+    match stack_to_dir_with(&spec.inputs, &out, &opts, &ctx.pipeline) {
         Ok(done) => {
             let s = &done.summary;
             row.planes = Some(s.planes);

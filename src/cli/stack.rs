@@ -212,6 +212,8 @@ pub fn run(args: StackArgs) -> Result<()> {
         }
         None => args.inputs.clone(),
     };
+    // An ImageJ or OME-TIFF z-stack's plane step gives SWING unless one was given.
+    opts.swing_um = opts.swing_um.or(allfocus::io::metadata_swing_um(&inputs)?);
     let done = stack_to_dir(&inputs, &args.out, &opts)?;
     let s = &done.summary;
     say!(
