@@ -6,12 +6,20 @@ layer-data tuples."""
 from __future__ import annotations
 
 import os
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
 import allfocus
 from . import _allfocus
+
+if TYPE_CHECKING:  # napari is optional: only its name is used here
+    Image = Any
+else:
+    try:
+        from napari.layers import Image
+    except ImportError:
+        Image = Any
 
 LayerData = Tuple[Any, Dict[str, Any], str]
 IMAGES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -52,8 +60,8 @@ def sample_microhand() -> List[LayerData]:
                       "scale": (truth["plane_um"], px, px)}, "image")]
 
 
-def all_in_focus(image: "napari.layers.Image", swing_um: float = 0.0,  # noqa: F821
-                 measure: str = "iqm", backend: str = "auto") -> List[LayerData]:
+def all_in_focus(image: "Image", swing_um: float = 0.0, measure: str = "iqm",
+                 backend: str = "auto") -> List[LayerData]:
     """Stack a (Z, Y, X[, 3]) image layer: adds its AIF and depth (µm) layers.
 
     SWING is ``swing_um`` or, when 0, the layer's z scale × Z."""
