@@ -127,6 +127,18 @@ pub fn stack_metadata<P: AsRef<Path>>(inputs: &[P]) -> Result<StackMetadata> {
     }
 }
 
+/// SWING (µm) from the inputs' metadata: N × the plane step of one
+/// multi-page TIFF z-stack that records it (ImageJ or OME), else `None`.
+/// `allfocus stack`, `batch` and the Python package take it when no SWING
+/// is given.
+pub fn metadata_swing_um<P: AsRef<Path>>(inputs: &[P]) -> Result<Option<f32>> {
+    let Some(plane_um) = stack_metadata(inputs)?.plane_um else {
+        return Ok(None);
+    };
+    let pages = super::decode::tiff_page_count(inputs[0].as_ref())?;
+    Ok(Some((plane_um * pages as f64) as f32))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,16 +164,4 @@ mod tests {
         assert!((nm.plane_um.unwrap() - 0.25).abs() < 1e-12);
         assert_eq!(nm.um_per_px, None);
     }
-}
-
-/// SWING (µm) from the inputs' metadata: N × the plane step of one
-/// multi-page TIFF z-stack that records it (ImageJ or OME), else `None`.
-/// `allfocus stack`, `batch` and the Python package take it when no SWING
-/// is given.
-pub fn metadata_swing_um<P: AsRef<Path>>(inputs: &[P]) -> Result<Option<f32>> {
-    let Some(plane_um) = stack_metadata(inputs)?.plane_um else {
-        return Ok(None);
-    };
-    let pages = super::decode::tiff_page_count(inputs[0].as_ref())?;
-    Ok(Some((plane_um * pages as f64) as f32))
 }
