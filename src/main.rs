@@ -65,7 +65,7 @@ struct Cli {
 enum Command {
     /// Stack one sweep into aif, height, index, depth, confidence and summary.json.
     Stack(cli::stack::StackArgs),
-    /// Align frames to a reference plane (focus breathing, drift, rotation): aligned frames and align.json.
+    /// Align frames to a reference plane (focus breathing, drift, rotation): aligned frames and align.json, or with --calibrate a per-plane table for live --align-table.
     Align(cli::align::AlignArgs),
     /// Stack many sweeps (sub-folders, multi-page TIFFs or a manifest) in parallel; resumable, shardable.
     Batch(cli::batch::BatchArgs),
@@ -89,6 +89,8 @@ enum Command {
     Locate(cli::locate::LocateArgs),
     /// Track a simulated micro hand sweep after sweep (LTPM in a predicted window).
     Track(cli::track::TrackArgs),
+    /// Cross-check the GPU against the CPU on your frames or random stacks, on one adapter or all.
+    Verify(cli::verify::VerifyArgs),
 }
 
 fn main() -> ExitCode {
@@ -130,6 +132,7 @@ fn main() -> ExitCode {
         Command::Setup(args) => cli::setup::run(args),
         Command::Locate(args) => cli::locate::run(args),
         Command::Track(args) => cli::track::run(args),
+        Command::Verify(args) => cli::verify::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

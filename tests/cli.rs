@@ -579,6 +579,69 @@ fn gpu_backend_matches_cpu_when_required() {
     }
 }
 
+/// A moving simulated stack: `--backend gpu` warps on the device in the
+/// stream (`Stacker::push_warped`), `--backend cpu` on the CPU, and with the
+/// stream's own AIF (`--fusion select --depth-filter none`) both write the
+/// same bytes. Skipped where no GPU adapter opens, unless
+/// ALLFOCUS_REQUIRE_GPU=1.
+#[test]
+fn aligned_stack_on_the_gpu_equals_the_cpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("moving");
+    allfocus_ok(&[
+        "simulate",
+        "--scene",
+        "surface",
+        "--size",
+        "96x80",
+        "--frame",
+        "1",
+        "--breathing",
+        "0.5",
+        "--drift",
+        "1",
+        "--rotation",
+        "0.02",
+        "--out",
+        path_str(&sim),
+    ]);
+    let stack = |backend: &str| {
+        let out = tmp.path().join(backend);
+        let o = allfocus(&[
+            "stack",
+            path_str(&sim),
+            "--out",
+            path_str(&out),
+            "--backend",
+            backend,
+            "--align",
+            "on",
+            "--fusion",
+            "select",
+            "--depth-filter",
+            "none",
+        ]);
+        (o, out)
+    };
+    let (o, gpu) = stack("gpu");
+    if !o.status.success() && std::env::var("ALLFOCUS_REQUIRE_GPU").as_deref() != Ok("1") {
+        println!("SKIP: no GPU: {}", String::from_utf8_lossy(&o.stderr));
+        return;
+    }
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, cpu) = stack("cpu");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary(&gpu)["backend"], "gpu");
+    assert_eq!(summary(&gpu)["alignment"]["warped"], true);
+    for f in ["index.png", "aif.png", "height.png"] {
+        assert_eq!(
+            fs::read(cpu.join(f)).unwrap(),
+            fs::read(gpu.join(f)).unwrap(),
+            "{f}: GPU and CPU agree exactly"
+        );
+    }
+}
+
 #[test]
 fn bench_json_shape() {
     let o = allfocus(&[
@@ -1011,6 +1074,85 @@ fn eval_json(sim: &Path, res: &Path) -> Value {
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
+/// A simulated stack whose light flickers (±10 % a plane): `--align-exposure`
+/// finds each plane's gain (align.json), brings the AIF back near the
+/// steady stack's and far above the uncorrected one, with and without a
+/// warp; `--align none --align-exposure` corrects brightness alone.
+#[test]
+fn align_exposure_undoes_flicker() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = |name: &str, extra: &[&str]| {
+        let dir = tmp.path().join(name);
+        let mut args = vec![
+            "simulate", "--scene", "surface", "--size", "192x160", "--frame", "1", "--seed", "3",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", path_str(&dir)]);
+        allfocus_ok(&args);
+        dir
+    };
+    let stack = |input: &Path, out: &str, extra: &[&str]| {
+        let out = tmp.path().join(out);
+        let mut args = vec!["stack", path_str(input), "--out", path_str(&out)];
+        args.extend_from_slice(extra);
+        allfocus_ok(&args);
+        out
+    };
+    let psnr = |sim: &Path, r: &Path| eval_json(sim, r)["aif"]["psnr_db"].as_f64().unwrap();
+    let steady = sim("steady", &[]);
+    let flicker = sim("flicker", &["--flicker", "10"]);
+    let gains: Vec<f64> =
+        serde_json::from_str::<Value>(&fs::read_to_string(flicker.join("truth.json")).unwrap())
+            .unwrap()["gains"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|g| g.as_f64().unwrap())
+            .collect();
+    assert_eq!(gains.len(), 30);
+    let base = psnr(&steady, &stack(&steady, "steady_r", &[]));
+    let raw = psnr(&flicker, &stack(&flicker, "raw", &[]));
+    for (name, extra) in [
+        ("auto", vec!["--align-exposure"]),
+        ("none", vec!["--align", "none", "--align-exposure"]),
+    ] {
+        let out = stack(&flicker, name, &extra);
+        let fixed = psnr(&flicker, &out);
+        assert!(
+            fixed > raw + 5.0 && fixed > base - 1.5,
+            "{name}: {fixed} dB against {raw} uncorrected, {base} steady"
+        );
+        let s = summary(&out);
+        assert_eq!(s["alignment"]["exposure"], true);
+        let a: Value =
+            serde_json::from_str(&fs::read_to_string(out.join("align.json")).unwrap()).unwrap();
+        // The gain that undoes plane k's flicker at mid-grey.
+        for k in [0usize, 7, 22, 29] {
+            let p = &a["planes"][k];
+            let (g, o) = (p["gain"].as_f64().unwrap(), p["offset"].as_f64().unwrap());
+            let corrected = (g * 128.0 * gains[k] + o) / 128.0;
+            assert!(
+                (corrected - 1.0).abs() < 0.03,
+                "plane {k}: {g} {o}, gain {}",
+                gains[k]
+            );
+        }
+    }
+    // With a warp too.
+    let both = sim(
+        "both",
+        &["--flicker", "10", "--breathing", "0.5", "--drift", "1"],
+    );
+    let moving = sim("moving", &["--breathing", "0.5", "--drift", "1"]);
+    let warped = psnr(&both, &stack(&both, "both_r", &["--align-exposure"]));
+    let unflickered = psnr(&moving, &stack(&moving, "moving_r", &[]));
+    let uncorrected = psnr(&both, &stack(&both, "both_raw", &[]));
+    assert!(
+        warped > uncorrected + 3.0 && warped > unflickered - 1.5,
+        "{warped} dB against {uncorrected} uncorrected, {unflickered} without flicker"
+    );
+}
+
 /// A simulated stack that breathes, drifts and turns: `--align auto` (the
 /// default) estimates and warps, recovers the known motion, and beats the
 /// unaligned AIF; a still stack gives `--align none`'s bytes; `align`
@@ -1116,4 +1258,91 @@ fn alignment_recovers_known_motion_and_leaves_still_stacks_alone() {
     let b: Value =
         serde_json::from_str(&fs::read_to_string(dir.join("align.json")).unwrap()).unwrap();
     assert_eq!(b["planes"][0]["matrix"], a["planes"][0]["matrix"]);
+}
+
+/// `align --calibrate` writes a per-plane table from one sweep; `live
+/// --sim --sim-breathing` streams a breathing camera through it; a table of
+/// another N, a corrupt one, or a directory for --out is one `error:` line.
+#[test]
+fn calibrated_table_drives_live_and_wrong_tables_fail() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = tmp.path().join("sweep");
+    allfocus_ok(&[
+        "simulate",
+        "--size",
+        "96x96",
+        "--frame",
+        "1",
+        "--breathing",
+        "0.5",
+        "--out",
+        path_str(&frames),
+    ]);
+    let table = tmp.path().join("table.json");
+    let o = allfocus_ok(&[
+        "align",
+        "--calibrate",
+        path_str(&frames),
+        "--out",
+        path_str(&table),
+    ]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("max corner shift per plane"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let t: Value = serde_json::from_str(&fs::read_to_string(&table).unwrap()).unwrap();
+    assert_eq!(
+        (&t["format"], &t["planes"], &t["width"], &t["height"]),
+        (
+            &Value::from("allfocus-align-table"),
+            &Value::from(30),
+            &Value::from(96),
+            &Value::from(96)
+        )
+    );
+    assert_eq!(t["matrices"].as_array().unwrap().len(), 30);
+    let live = |frame: &str, table: &Path| {
+        allfocus(&[
+            "live",
+            "--sim",
+            "--size",
+            "96",
+            "--frame",
+            frame,
+            "--sim-breathing",
+            "0.5",
+            "--align-table",
+            path_str(table),
+            "--seconds",
+            "1",
+            "--json",
+        ])
+    };
+    let o = live("1", &table);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["aligned"], true, "{report}");
+    assert!(report["sweeps"].as_u64().unwrap() > 0, "{report}");
+
+    let one_error = |o: &Output, what: &str| {
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        assert!(lines[0].contains(what), "{err}");
+    };
+    // N = 60 against a table of 30 planes.
+    one_error(&live("2", &table), "30 planes of 96x96");
+    let corrupt = tmp.path().join("corrupt.json");
+    fs::write(&corrupt, "{\"format\": \"allfocus-align-table\"").unwrap();
+    one_error(&live("1", &corrupt), "not an alignment table");
+    let o = allfocus(&[
+        "align",
+        "--calibrate",
+        path_str(&frames),
+        "--out",
+        path_str(tmp.path()),
+    ]);
+    one_error(&o, "not a directory");
 }

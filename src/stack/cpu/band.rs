@@ -186,6 +186,30 @@ impl<L: Lane, P: Pix> Band<L, P> {
         slots: &[Slot<S>],
         avx512: bool,
     ) {
+        // A batch with a warped frame's cover runs a copy of its own, so
+        // that the plain path's loop stays as it was (it measured 8 % slower
+        // with the cover's test in it).
+        // SAFETY: the caller's contract.
+        unsafe {
+            if slots.iter().any(|s| !s.cover.is_empty()) {
+                self.rows_covered::<S, true>(g, slots, avx512)
+            } else {
+                self.rows_covered::<S, false>(g, slots, avx512)
+            }
+        }
+    }
+
+    /// [`Band::process_rows`]; `COVER`: some frame of the batch has a cover.
+    ///
+    /// # Safety
+    /// `avx512` only on a CPU that reports AVX-512 F and BW.
+    #[inline(always)]
+    unsafe fn rows_covered<S: Sample, const COVER: bool>(
+        &mut self,
+        g: Geometry,
+        slots: &[Slot<S>],
+        avx512: bool,
+    ) {
         let (a, wp, n_ring) = (g.a, g.wp, 2 * g.a as isize + 1);
         let y0 = self.y0 as isize;
         let mut rows: [&[S]; 2 * crate::focus::MAX_DISPERSION_RADIUS as usize + 1] = [&[]; 17];
@@ -259,6 +283,9 @@ impl<L: Lane, P: Pix> Band<L, P> {
                         *o = L::from_u32(v);
                     }
                 }
+                if COVER && !slot.cover.is_empty() {
+                    uncover(&mut iqm_row[..g.w], slot.cover[y]);
+                }
             }
             // The selection of every frame of the batch.
             let o = (y - self.y0) * wp;
@@ -287,12 +314,26 @@ impl<L: Lane, P: Pix> Band<L, P> {
     }
 }
 
+/// A warped frame's focus row outside its covered span `[x0, x1)` set to 0
+/// (docs/design.md, "Exact semantics", Coverage); out of line, so that the
+/// plain path's loop stays as it was.
+#[cold]
+#[inline(never)]
+fn uncover<L: Lane>(row: &mut [L], [x0, x1]: [u32; 2]) {
+    let (x0, x1) = (x0 as usize, (x1 as usize).max(x0 as usize));
+    row[..x0].fill(L::default());
+    row[x1..].fill(L::default());
+}
+
 impl<L: Lane, P: Pix> Band<L, P> {
     /// Whether the hand-written AVX-512 kernels are written for this engine and
-    /// batch: 8-bit grey samples and AIF, the IQM.
+    /// batch: 8-bit grey samples and AIF, the IQM, frames that cover every
+    /// pixel.
     pub(super) fn avx512_applies<S: Sample>(slots: &[Slot<S>]) -> bool {
         let one_byte = std::mem::size_of::<S>() == 1 && std::mem::size_of::<P>() == 1;
-        let iqm_grey = slots.iter().all(|s| s.rgb.is_empty() && s.map.is_empty());
+        let iqm_grey = slots
+            .iter()
+            .all(|s| s.rgb.is_empty() && s.map.is_empty() && s.cover.is_empty());
         one_byte && iqm_grey
     }
 
