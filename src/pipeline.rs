@@ -191,9 +191,14 @@ pub fn check_options(opts: &StackOptions) -> Result<()> {
     opts.measure.validate(&opts.focus, PixelFormat::Gray8)
 }
 
-/// Warps frame `f` of plane `plane` into the reference's geometry.
-fn warp_plane(a: &Alignment, plane: usize, f: FrameView<'_>, out: &mut Frame) -> Result<()> {
-    let tables = align::warp::Tables::new(
+/// The warp tables of plane `plane` from frame `f` into `out`'s geometry.
+fn plane_tables(
+    a: &Alignment,
+    plane: usize,
+    f: FrameView<'_>,
+    out: &Frame,
+) -> Result<align::warp::Tables> {
+    align::warp::Tables::new(
         &a.transform(plane),
         align::warp::WarpParams {
             width: out.width(),
@@ -201,8 +206,7 @@ fn warp_plane(a: &Alignment, plane: usize, f: FrameView<'_>, out: &mut Frame) ->
             src_width: f.width(),
             src_height: f.height(),
         },
-    )?;
-    align::warp::warp_into(f, &tables, out)
+    )
 }
 
 /// Stacks `frames` (input order; plane k = k-th frame, or N−1−k with
@@ -263,18 +267,19 @@ pub fn stack_frames_with(
     // Pass 1, as in the command.
     let mode = align::effective_mode(opts.align.mode, n, config.width, config.height);
     let estimating = mode != AlignMode::None;
-    let push_now = mode != AlignMode::On;
+    let exposure = opts.align.exposure && n >= 2;
+    let push_now = mode != AlignMode::On && !exposure;
     let mut speculate = true;
     let reduction = align::reduction_for(config.width, config.height);
     let quick_reduction = align::quick_reduction_for(config.width, config.height);
-    let keep = (estimating && frame_bytes <= KEEP_FRAME_BYTES)
+    let keep = ((estimating || exposure) && frame_bytes <= KEEP_FRAME_BYTES)
         || (opts.fusion == Fusion::Depth && n.saturating_mul(frame_bytes) <= KEEP_SWEEP_BYTES);
     let mut reduced = Vec::new();
     let mut quick = Vec::new();
     let mut align_time = Duration::ZERO;
     let mut scratch = None;
     for i in 0..n {
-        if estimating {
+        if estimating || exposure {
             let t = Instant::now();
             let r = (!keep).then(|| align::reduce(frames.owned(i, &mut scratch), reduction));
             if mode == AlignMode::Auto {
@@ -321,7 +326,7 @@ pub fn stack_frames_with(
         quick_shift = Some(shift);
     }
     let still = quick_shift.is_some_and(|s| s < align::PAIR_DEADBAND_PX);
-    let alignment = if estimating && !still {
+    let mut alignment = if estimating && !still {
         let t = Instant::now();
         if keep {
             reduced = (0..n)
@@ -340,7 +345,6 @@ pub fn stack_frames_with(
             reduction,
             &opts.align,
         );
-        drop(reduced);
         align_time += t.elapsed();
         let a = match estimated {
             Ok(a) => a,
@@ -366,24 +370,79 @@ pub fn stack_frames_with(
         && alignment
             .as_ref()
             .is_some_and(|a| mode == AlignMode::On || a.moves());
-    // The warped frames, for the fusion (the command keeps them when small,
-    // else warps them again: the same pixels).
+    let estimated = alignment.is_some();
+    let luts = if exposure {
+        let t = Instant::now();
+        if reduced.is_empty() {
+            reduced = (0..n)
+                .into_par_iter()
+                .map_init(
+                    || None,
+                    |scratch, i| align::reduce(frames.owned(i, scratch), reduction),
+                )
+                .collect();
+        }
+        let (luts, failed) = align::exposure::match_stack(
+            &reduced,
+            &mut alignment,
+            warped,
+            &plane_of,
+            opts.align.reference,
+            (config.width, config.height),
+            reduction,
+            config.format,
+        )?;
+        for k in failed {
+            log::warn!("plane {k}: its brightness could not be matched to the reference's");
+        }
+        align_time += t.elapsed();
+        Some(luts)
+    } else {
+        None
+    };
+    drop(reduced);
+    // The corrected and warped frames, for the fusion (the command keeps
+    // them when small, else makes them again: the same pixels). The warp
+    // runs here for either backend (the GPU's in-stream warp gives the same
+    // pixels and coverage).
     let mut warped_frames: Vec<Frame> = Vec::new();
-    if warped {
-        let a = alignment.as_ref().expect("estimated");
+    if warped || luts.is_some() {
         if push_now && stacker.planes_pushed() > 0 {
             let t = Instant::now();
             stacker.finish()?;
             compute += t.elapsed();
         }
         for i in 0..n {
-            let mut out = Frame::zeros(config.width, config.height, config.format)?;
+            let k = plane_of(i);
             let t = Instant::now();
-            warp_plane(a, plane_of(i), frames.view(i), &mut out)?;
-            align_time += t.elapsed();
-            let t = Instant::now();
-            stacker.push(&out, plane_of(i))?;
-            compute += t.elapsed();
+            let mut corrected = None;
+            let src = match &luts {
+                Some(l) => {
+                    let mut f = frames.view(i).to_frame();
+                    l[k].apply(&mut f);
+                    corrected.insert(f).view()
+                }
+                None => frames.view(i),
+            };
+            let out = match alignment.as_ref().filter(|_| warped) {
+                Some(a) => {
+                    let mut out = Frame::zeros(config.width, config.height, config.format)?;
+                    let tables = plane_tables(a, k, src, &out)?;
+                    align::warp::warp_into(src, &tables, &mut out)?;
+                    align_time += t.elapsed();
+                    let t = Instant::now();
+                    stacker.push_prewarped(&out, k, &tables)?;
+                    compute += t.elapsed();
+                    out
+                }
+                None => {
+                    align_time += t.elapsed();
+                    let t = Instant::now();
+                    stacker.push(src, k)?;
+                    compute += t.elapsed();
+                    corrected.take().expect("corrected")
+                }
+            };
             if opts.fusion == Fusion::Depth {
                 warped_frames.push(out);
             }
@@ -430,7 +489,7 @@ pub fn stack_frames_with(
     };
     let align_json = alignment
         .clone()
-        .filter(|_| warped || mode == AlignMode::On);
+        .filter(|_| warped || mode == AlignMode::On || exposure);
 
     let mut plane_files: Vec<PlaneFile> = (0..n)
         .map(|i| PlaneFile {
@@ -467,12 +526,16 @@ pub fn stack_frames_with(
             mode: opts.align.mode,
             model: opts.align.model,
             reference_requested: opts.align.reference,
+            exposure: opts.align.exposure,
             crop_requested: opts.crop,
             reference: alignment.as_ref().map(|a| a.reference),
-            estimated: alignment.is_some(),
+            estimated,
             quick_pair_shift_px: quick_shift,
             warped,
-            max_corner_shift_px: alignment.as_ref().map(|a| a.max_corner_shift_px),
+            max_corner_shift_px: alignment
+                .as_ref()
+                .filter(|_| estimated)
+                .map(|a| a.max_corner_shift_px),
             failed_planes: alignment
                 .iter()
                 .flat_map(|a| a.planes.iter().filter(|p| p.failure.is_some()))
@@ -606,6 +669,7 @@ pub fn finish_streamed(
             mode: AlignMode::None,
             model: opts.align.model,
             reference_requested: None,
+            exposure: false,
             crop_requested: false,
             reference: None,
             estimated: false,

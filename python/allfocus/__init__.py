@@ -26,6 +26,7 @@ STACK_OPTIONS: Dict[str, Any] = {
     "align": "auto",
     "align_model": "similarity",
     "align_reference": None,
+    "align_exposure": False,
     "crop": False,
     "depth_filter": "edge-aware",
     "halo_radius": 20,
@@ -131,7 +132,7 @@ def stack(
     tenengrad, variance), ``area_radius`` (7), ``dispersion_radius`` (1),
     ``backend`` (auto, cpu, gpu) and, in ``options``, those of
     ``STACK_OPTIONS`` (``align``, ``align_model``, ``align_reference``,
-    ``crop``, ``depth_filter``, ``halo_radius``, ``fusion``, ``adapter``,
+    ``align_exposure``, ``crop``, ``depth_filter``, ``halo_radius``, ``fusion``, ``adapter``,
     ``all_files``, ``series``, ``strict``).
     """
     _check_options(options, STACK_OPTIONS, "stack")

@@ -111,6 +111,7 @@ fn stack_options(opts: &Bound<'_, PyDict>) -> PyResult<(StackOptions, DiscoverOp
             None => AlignModel::default(),
         },
         reference: get(opts, "align_reference")?,
+        exposure: get(opts, "align_exposure")?.unwrap_or(false),
     };
     o.crop = get(opts, "crop")?.unwrap_or(false);
     if let Some(s) = get::<String>(opts, "depth_filter")? {

@@ -74,6 +74,21 @@ def test_a_moving_stack_is_aligned_and_cropped_as_by_the_command(cli, tmp_path):
     assert_same_dirs(tmp_path / "cli", tmp_path / "arr", drop=("inputs", "plane_files"))
 
 
+def test_a_flickering_stack_is_corrected_as_by_the_command(cli, tmp_path):
+    sim = tmp_path / "sim"
+    cli("simulate", "--scene", "surface", "--seed", "4", "--frame", "1", "--size", "96x80",
+        "--flicker", "10", "--drift", "1", "--out", sim)
+    cli("stack", sim, "--out", tmp_path / "cli", "--align-exposure", "--backend", "cpu")
+    r = allfocus.stack(sim, align_exposure=True, backend="cpu")
+    assert r.summary["alignment"]["exposure"]
+    r.save(tmp_path / "py")
+    assert_same_dirs(tmp_path / "cli", tmp_path / "py")
+    cli("stack", sim, "--out", tmp_path / "cli_none", "--align", "none", "--align-exposure",
+        "--backend", "cpu")
+    allfocus.stack(sim, align="none", align_exposure=True, backend="cpu").save(tmp_path / "py_none")
+    assert_same_dirs(tmp_path / "cli_none", tmp_path / "py_none")
+
+
 def test_16_bit_frames_stack_as_by_the_command(cli, tmp_path):
     sim = tmp_path / "sim"
     cli("simulate", "--scene", "spheres", "--frame", "1", "--size", "80x64",

@@ -181,6 +181,60 @@ pub fn estimate(
     (out, failed)
 }
 
+/// `--align-exposure` for a whole stack: every plane's exposure against
+/// the reference (`alignment`'s, else `reference` or N/2), on the reduced
+/// planes `planes` (push order, factor `reduction`) seen through the
+/// transforms the warp uses (`warped`; the identity otherwise). The
+/// exposures are recorded in `alignment`, made here (every plane where it
+/// is) when nothing was estimated. Returns the tables by plane k, and the
+/// planes whose fit failed (they keep their brightness).
+#[allow(clippy::too_many_arguments)]
+pub fn match_stack(
+    planes: &[Gray],
+    alignment: &mut Option<super::Alignment>,
+    warped: bool,
+    plane_of: &dyn Fn(usize) -> usize,
+    reference: Option<usize>,
+    (width, height): (u32, u32),
+    reduction: usize,
+    format: PixelFormat,
+) -> crate::Result<(Vec<ExposureLut>, Vec<usize>)> {
+    let n = planes.len();
+    let k_ref = match alignment {
+        Some(a) => a.reference,
+        None => reference.unwrap_or(n / 2),
+    };
+    let i_ref = (0..n)
+        .find(|&i| plane_of(i) == k_ref)
+        .ok_or(crate::Error::PlaneOutOfRange {
+            plane: k_ref,
+            planes: n,
+        })?;
+    let transforms: Vec<Transform> = (0..n)
+        .map(|i| match alignment.as_ref().filter(|_| warped) {
+            Some(a) => a.transform(plane_of(i)),
+            None => Transform::IDENTITY,
+        })
+        .collect();
+    let (found, failed) = estimate(planes, &transforms, i_ref, reduction);
+    let mut by_plane = vec![Exposure::IDENTITY; n];
+    for (i, e) in found.into_iter().enumerate() {
+        by_plane[plane_of(i)] = e;
+    }
+    let a = alignment.get_or_insert_with(|| {
+        let mut a = super::Alignment::still(width, height, n, plane_of);
+        a.reference = k_ref;
+        a.planes.iter_mut().for_each(|p| p.failure = None);
+        a
+    });
+    a.set_exposures(&by_plane);
+    let luts = by_plane
+        .iter()
+        .map(|e| ExposureLut::new(*e, format))
+        .collect();
+    Ok((luts, failed.into_iter().map(plane_of).collect()))
+}
+
 /// An exposure as a lookup table over a format's sample values.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ExposureLut {

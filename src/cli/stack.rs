@@ -623,49 +623,23 @@ pub fn stack_to_dir_with(
                 .map(|f| align::reduce(f, reduction))
                 .collect();
         }
-        let k_ref = match &alignment {
-            Some(a) => a.reference,
-            None => opts.align.reference.unwrap_or(n / 2),
-        };
-        let i_ref = (0..n)
-            .find(|&i| plane_of(i) == k_ref)
-            .ok_or(Error::PlaneOutOfRange {
-                plane: k_ref,
-                planes: n,
-            })?;
-        let transforms: Vec<align::Transform> = (0..n)
-            .map(|i| match alignment.as_ref().filter(|_| warped) {
-                Some(a) => a.transform(plane_of(i)),
-                None => align::Transform::IDENTITY,
-            })
-            .collect();
-        let (found, failed) = align::exposure::estimate(&reduced, &transforms, i_ref, reduction);
-        for i in failed {
+        let (luts, failed) = align::exposure::match_stack(
+            &reduced,
+            &mut alignment,
+            warped,
+            &plane_of,
+            opts.align.reference,
+            (config.width, config.height),
+            reduction,
+            config.format,
+        )?;
+        for k in failed {
             eprintln!(
-                "warning: plane {}: its brightness could not be matched to the reference's; it keeps its own",
-                plane_of(i)
+                "warning: plane {k}: its brightness could not be matched to the reference's; it keeps its own"
             );
         }
-        let mut by_plane = vec![align::exposure::Exposure::IDENTITY; n];
-        for (i, e) in found.into_iter().enumerate() {
-            by_plane[plane_of(i)] = e;
-        }
-        let a = alignment.get_or_insert_with(|| {
-            // No transform was estimated: align.json records the exposure
-            // alone, every plane where it is.
-            let mut a = align::Alignment::still(config.width, config.height, n, &plane_of);
-            a.reference = k_ref;
-            a.planes.iter_mut().for_each(|p| p.failure = None);
-            a
-        });
-        a.set_exposures(&by_plane);
         align_time += t.elapsed();
-        Some(
-            by_plane
-                .iter()
-                .map(|e| align::exposure::ExposureLut::new(*e, config.format))
-                .collect::<Vec<_>>(),
-        )
+        Some(luts)
     } else {
         None
     };
