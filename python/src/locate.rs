@@ -66,6 +66,8 @@ fn opts(d: &Bound<'_, PyDict>) -> PyResult<Opts> {
 }
 
 struct Sweep {
+    /// A `stack --crop` result's rectangle of the reference frame.
+    crop: Option<[u32; 4]>,
     result: StackResult,
     frames: Option<Vec<Frame>>,
     geom: Geometry,
@@ -75,10 +77,17 @@ struct Sweep {
 
 /// A stack result as `allfocus locate` reads a result folder: the AIF,
 /// HEIGHT and the paper's per-pixel depth.
-fn from_result(r: &StackResult, planes: usize, o: &Opts, um_per_px: Option<f64>) -> Sweep {
+fn from_result(
+    r: &StackResult,
+    planes: usize,
+    o: &Opts,
+    um_per_px: Option<f64>,
+    crop: Option<[u32; 4]>,
+) -> Sweep {
     let n = r.depth_um.len();
     let swing = o.swing_um.unwrap_or(r.swing_um as f64);
     Sweep {
+        crop,
         result: StackResult {
             width: r.width,
             height: r.height,
@@ -139,6 +148,7 @@ fn from_frames(inputs: &[PathBuf], o: &Opts) -> allfocus::Result<Sweep> {
     }
     let result = stacker.finish()?;
     Ok(Sweep {
+        crop: None,
         result,
         frames: Some(frames),
         geom: Geometry {
@@ -182,6 +192,7 @@ fn run(sweep: Sweep, o: &Opts) -> allfocus::Result<String> {
         pipette: None,
         spheres: Vec::new(),
         not_found: Default::default(),
+        crop: None,
         timings_ms: LocateTimings {
             stack: sweep.stack_ms,
             ..LocateTimings::default()
@@ -265,7 +276,7 @@ fn run(sweep: Sweep, o: &Opts) -> allfocus::Result<String> {
         }
         report.timings_ms.spheres = start.elapsed().as_secs_f64() * 1e3;
     }
-    if let Some(out) = &o.out {
+    let overlay = o.out.as_ref().map(|_| {
         let mut img = overlay::base(&result.aif);
         overlay::draw_lines(&mut img, &lines);
         let tips: Vec<Tip> = report
@@ -276,6 +287,13 @@ fn run(sweep: Sweep, o: &Opts) -> allfocus::Result<String> {
             .collect();
         overlay::draw_tips(&mut img, &tips);
         overlay::draw_spheres(&mut img, &report.spheres);
+        img
+    });
+    // The overlay shows the result's pixels; the report the reference's.
+    if let Some(rect) = sweep.crop {
+        report.uncrop(rect);
+    }
+    if let (Some(out), Some(img)) = (&o.out, overlay) {
         let (w, h) = img.dimensions();
         report.write(out, &Frame::rgb8(w, h, img.into_raw())?)?;
     }
@@ -291,9 +309,17 @@ pub fn locate_result(
     opts: &Bound<'_, PyDict>,
 ) -> PyResult<String> {
     let o = self::opts(opts)?;
-    let (r, planes, um_per_px) =
-        result.with(|s| (s.result.clone(), s.summary.planes, s.metadata.um_per_px));
-    compute(py, move || run(from_result(&r, planes, &o, um_per_px), &o))
+    let (r, planes, um_per_px, crop) = result.with(|s| {
+        (
+            s.result.clone(),
+            s.summary.planes,
+            s.metadata.um_per_px,
+            s.summary.alignment.crop,
+        )
+    });
+    compute(py, move || {
+        run(from_result(&r, planes, &o, um_per_px, crop), &o)
+    })
 }
 
 /// Locates in a result folder or in the frames of one sweep.
@@ -375,5 +401,15 @@ fn result_folder(dir: &std::path::Path, o: &Opts) -> allfocus::Result<Sweep> {
         depth_regularized_um: Vec::new(),
         trusted: Vec::new(),
     };
-    Ok(from_result(&r, planes, o, um_per_px))
+    // A `--crop` result: positions go back into the reference frame.
+    let crop = match &summary["alignment"]["crop"] {
+        serde_json::Value::Null => None,
+        rect => Some(
+            serde_json::from_value::<[u32; 4]>(rect.clone())
+                .ok()
+                .filter(|c| (c[2], c[3]) == (w, h))
+                .ok_or_else(|| bad("its crop is not the result's rectangle"))?,
+        ),
+    };
+    Ok(from_result(&r, planes, o, um_per_px, crop))
 }
