@@ -20,10 +20,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if paths.len() < 2 {
         return Err("usage: pcb_known_motion FRAME FRAME...".into());
     }
-    let frames: Vec<Frame> = paths
-        .iter()
-        .map(io::read_image)
-        .collect::<Result<_, _>>()?;
+    let frames: Vec<Frame> = paths.iter().map(io::read_image).collect::<Result<_, _>>()?;
     let (w, h) = (frames[0].width(), frames[0].height());
     let n = frames.len();
     let plane_of = |i: usize| i;

@@ -5,12 +5,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use allfocus::frame::{Frame, Pixels};
-use allfocus::locate::ltpm::{self, LtpmParams};
-use allfocus::locate::report::{FingerEntry, LocateReport, LocateTimings};
-use allfocus::locate::silhouette::{self, SilhouetteParams};
-use allfocus::locate::spheres::{self, SphereParams};
-use allfocus::locate::template::{self, TemplateParams, TipTemplate};
-use allfocus::locate::{overlay, Geometry, Layout, Method, Tip};
+use allfocus::locate::report::{self, LocateReport};
+use allfocus::locate::{Geometry, Layout, Method};
 use allfocus::{Backend, Error, FocusParams, StackConfig, StackResult, Stacker};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -163,139 +159,30 @@ fn from_frames(inputs: &[PathBuf], o: &Opts) -> allfocus::Result<Sweep> {
 
 /// `allfocus locate`'s analysis of a sweep: locate.json's text.
 fn run(sweep: Sweep, o: &Opts) -> allfocus::Result<String> {
-    let (mut want_fingers, want_pipette, mut want_spheres) = (o.fingers, o.pipette, o.spheres);
-    if !want_fingers && !want_pipette && !want_spheres {
-        want_fingers = true;
-        want_spheres = true;
-    }
-    let layout = o.layout.unwrap_or(match (o.method, sweep.scene) {
-        (Some(Method::Silhouette | Method::Template), _) => Layout::Horizontal,
-        (Some(Method::Ltpm), _) => Layout::Vertical,
-        (None, Some(allfocus::sim::Scene::Needles)) => Layout::Horizontal,
-        _ => Layout::Vertical,
-    });
-    let method = o.method.unwrap_or(match layout {
-        Layout::Horizontal => Method::Silhouette,
-        Layout::Vertical => Method::Ltpm,
-    });
-    let geom = sweep.geom;
-    let result = &sweep.result;
-    let mut report = LocateReport {
+    let (method, layout) = report::choose(
+        o.method,
+        o.layout,
+        sweep.scene == Some(allfocus::sim::Scene::Needles),
+    );
+    let (mut report, overlay) = LocateReport::search(
         method,
         layout,
-        width: result.width,
-        height: result.height,
-        um_per_px: geom.um_per_px,
-        swing_um: geom.swing_um,
-        planes: geom.planes,
-        fingers: Vec::new(),
-        pipette: None,
-        spheres: Vec::new(),
-        not_found: Default::default(),
-        crop: None,
-        timings_ms: LocateTimings {
-            stack: sweep.stack_ms,
-            ..LocateTimings::default()
+        &sweep.result,
+        sweep.frames.as_deref(),
+        &sweep.geom,
+        report::Wanted {
+            fingers: o.fingers,
+            pipette: o.pipette,
+            spheres: o.spheres,
         },
-    };
-    let mut lines = Vec::new();
-    let start = Instant::now();
-    if want_fingers {
-        let found = match method {
-            Method::Ltpm => ltpm::analyse(result, &geom, &LtpmParams::default()).map(|r| {
-                lines.extend(r.lines.iter().copied());
-                FingerEntry::from_ltpm(r)
-            }),
-            Method::Silhouette | Method::Template => {
-                let frames = sweep.frames.as_deref().ok_or_else(|| {
-                    Error::InvalidParameter(
-                        "the silhouette and template methods need the focal images, not a stack result".into(),
-                    )
-                })?;
-                let params = SilhouetteParams {
-                    layout,
-                    ..SilhouetteParams::default()
-                };
-                let tips = silhouette::locate_needles(&result.aif, frames, &geom, &params);
-                if method == Method::Template {
-                    tips.and_then(|tips| {
-                        let tp = TemplateParams {
-                            layout: params.layout,
-                            ..TemplateParams::default()
-                        };
-                        tips.into_iter()
-                            .map(|t| {
-                                let tpl =
-                                    TipTemplate::capture(&t.name, &result.aif, t.tip_px, &tp)?;
-                                template::locate_with_template(
-                                    &tpl,
-                                    &result.aif,
-                                    frames,
-                                    &geom,
-                                    &tp,
-                                )
-                            })
-                            .collect::<allfocus::Result<Vec<Tip>>>()
-                    })
-                } else {
-                    tips
-                }
-                .map(|t| t.into_iter().map(FingerEntry::plain).collect())
-            }
-        };
-        match found {
-            Ok(f) => report.fingers = f,
-            Err(e) => {
-                report.not_found.insert("fingers".into(), e.to_string());
-            }
-        }
-    }
-    if want_pipette {
-        let params = LtpmParams {
-            pipette: true,
-            ..LtpmParams::default()
-        };
-        match ltpm::analyse(result, &geom, &params) {
-            Ok(r) => {
-                lines.extend(r.lines.iter().copied());
-                report.pipette = FingerEntry::from_ltpm(r).into_iter().next();
-            }
-            Err(e) => {
-                report.not_found.insert("pipette".into(), e.to_string());
-            }
-        }
-    }
-    report.timings_ms.fingers = start.elapsed().as_secs_f64() * 1e3;
-    if want_spheres {
-        let start = Instant::now();
-        match spheres::locate_spheres(result, &geom, &SphereParams::default()) {
-            Ok(s) => report.spheres = s,
-            Err(e) => {
-                report.not_found.insert("spheres".into(), e.to_string());
-            }
-        }
-        report.timings_ms.spheres = start.elapsed().as_secs_f64() * 1e3;
-    }
-    let overlay = o.out.as_ref().map(|_| {
-        let mut img = overlay::base(&result.aif);
-        overlay::draw_lines(&mut img, &lines);
-        let tips: Vec<Tip> = report
-            .fingers
-            .iter()
-            .chain(&report.pipette)
-            .map(|f| f.tip.clone())
-            .collect();
-        overlay::draw_tips(&mut img, &tips);
-        overlay::draw_spheres(&mut img, &report.spheres);
-        img
-    });
+        sweep.stack_ms,
+    )?;
     // The overlay shows the result's pixels; the report the reference's.
     if let Some(rect) = sweep.crop {
         report.uncrop(rect);
     }
-    if let (Some(out), Some(img)) = (&o.out, overlay) {
-        let (w, h) = img.dimensions();
-        report.write(out, &Frame::rgb8(w, h, img.into_raw())?)?;
+    if let Some(out) = &o.out {
+        report.write(out, &overlay)?;
     }
     let json = report.to_json_pretty()?;
     Ok(String::from_utf8_lossy(&json).into_owned())

@@ -15,11 +15,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use allfocus::frame::Frame;
-use allfocus::locate::ltpm::{self, LtpmParams};
-use allfocus::locate::silhouette::{self, SilhouetteParams};
-use allfocus::locate::spheres::{self, SphereParams};
-use allfocus::locate::template::{self, TemplateParams, TipTemplate};
-use allfocus::locate::{overlay, Geometry, Tip};
+use allfocus::locate::Geometry;
 use allfocus::{Backend, FocusParams, StackConfig, StackResult, Stacker};
 use anyhow::{bail, Context, Result};
 
@@ -28,9 +24,7 @@ use allfocus::output::{AIF_PNG, AIF_TIF, DEPTH_RAW_TIF, DEPTH_TIF, HEIGHT_PNG, S
 use super::stack::simulated_stack;
 
 /// `locate.json`'s schema lives in the library, with the output file names.
-pub use allfocus::locate::report::{
-    FingerEntry, LocateReport, LocateTimings, LOCATE_JSON, OVERLAY_PNG,
-};
+pub use allfocus::locate::report::{self, LocateReport, LOCATE_JSON, OVERLAY_PNG};
 /// `--layout`: how the glass enters the image, the library's
 /// [`allfocus::locate::Layout`] itself.
 pub use allfocus::locate::Layout as LayoutArg;
@@ -220,12 +214,6 @@ fn load_sweep(args: &LocateArgs) -> Result<Sweep> {
 }
 
 pub fn run(args: LocateArgs) -> Result<()> {
-    let (mut want_fingers, want_pipette, mut want_spheres) =
-        (args.fingers, args.pipette, args.spheres);
-    if !want_fingers && !want_pipette && !want_spheres {
-        want_fingers = true;
-        want_spheres = true;
-    }
     if let Some(p) = args.um_per_px {
         if !(p.is_finite() && p > 0.0) {
             bail!("--um-per-px {p} must be a positive number");
@@ -237,127 +225,24 @@ pub fn run(args: LocateArgs) -> Result<()> {
         }
     }
     let sweep = load_sweep(&args)?;
-    let layout = args.layout.unwrap_or(match (args.method, sweep.scene) {
-        (Some(MethodArg::Silhouette | MethodArg::Template), _) => LayoutArg::Horizontal,
-        (Some(MethodArg::Ltpm), _) => LayoutArg::Vertical,
-        (None, Some(allfocus::sim::Scene::Needles)) => LayoutArg::Horizontal,
-        _ => LayoutArg::Vertical,
-    });
-    let method = args.method.unwrap_or(match layout {
-        LayoutArg::Horizontal => MethodArg::Silhouette,
-        LayoutArg::Vertical => MethodArg::Ltpm,
-    });
-    let geom = sweep.geom;
-    let result = &sweep.result;
-    let mut report = LocateReport {
+    let (method, layout) = report::choose(
+        args.method,
+        args.layout,
+        sweep.scene == Some(allfocus::sim::Scene::Needles),
+    );
+    let (mut report, frame) = LocateReport::search(
         method,
         layout,
-        width: result.width,
-        height: result.height,
-        um_per_px: geom.um_per_px,
-        swing_um: geom.swing_um,
-        planes: geom.planes,
-        fingers: Vec::new(),
-        pipette: None,
-        spheres: Vec::new(),
-        not_found: Default::default(),
-        timings_ms: LocateTimings {
-            stack: sweep.stack_ms,
-            ..LocateTimings::default()
+        &sweep.result,
+        sweep.frames.as_deref(),
+        &sweep.geom,
+        report::Wanted {
+            fingers: args.fingers,
+            pipette: args.pipette,
+            spheres: args.spheres,
         },
-        crop: None,
-    };
-    let mut lines = Vec::new();
-    let start = Instant::now();
-    if want_fingers {
-        let found = match method {
-            MethodArg::Ltpm => ltpm::analyse(result, &geom, &LtpmParams::default()).map(|r| {
-                lines.extend(r.lines.iter().copied());
-                FingerEntry::from_ltpm(r)
-            }),
-            MethodArg::Silhouette | MethodArg::Template => {
-                let frames = sweep.frames.as_deref().context(
-                    "the silhouette and template methods need the focal images, not a stack result folder",
-                )?;
-                let params = SilhouetteParams {
-                    layout,
-                    ..SilhouetteParams::default()
-                };
-                let tips = silhouette::locate_needles(&result.aif, frames, &geom, &params);
-                if method == MethodArg::Template {
-                    // The template is taken once from the silhouette tip
-                    // (paper A §V.A step 1), then found again in the sweep.
-                    tips.and_then(|tips| {
-                        let tp = TemplateParams {
-                            layout: params.layout,
-                            ..TemplateParams::default()
-                        };
-                        tips.into_iter()
-                            .map(|t| {
-                                let tpl =
-                                    TipTemplate::capture(&t.name, &result.aif, t.tip_px, &tp)?;
-                                template::locate_with_template(
-                                    &tpl,
-                                    &result.aif,
-                                    frames,
-                                    &geom,
-                                    &tp,
-                                )
-                            })
-                            .collect::<allfocus::Result<Vec<Tip>>>()
-                    })
-                } else {
-                    tips
-                }
-                .map(|t| t.into_iter().map(FingerEntry::plain).collect())
-            }
-        };
-        match found {
-            Ok(f) => report.fingers = f,
-            Err(e) => {
-                report.not_found.insert("fingers".into(), e.to_string());
-            }
-        }
-    }
-    if want_pipette {
-        let params = LtpmParams {
-            pipette: true,
-            ..LtpmParams::default()
-        };
-        match ltpm::analyse(result, &geom, &params) {
-            Ok(r) => {
-                lines.extend(r.lines.iter().copied());
-                report.pipette = FingerEntry::from_ltpm(r).into_iter().next();
-            }
-            Err(e) => {
-                report.not_found.insert("pipette".into(), e.to_string());
-            }
-        }
-    }
-    report.timings_ms.fingers = start.elapsed().as_secs_f64() * 1e3;
-    if want_spheres {
-        let start = Instant::now();
-        match spheres::locate_spheres(result, &geom, &SphereParams::default()) {
-            Ok(s) => report.spheres = s,
-            Err(e) => {
-                report.not_found.insert("spheres".into(), e.to_string());
-            }
-        }
-        report.timings_ms.spheres = start.elapsed().as_secs_f64() * 1e3;
-    }
-
-    // The overlay: lines by type, tips, circles.
-    let mut img = overlay::base(&result.aif);
-    overlay::draw_lines(&mut img, &lines);
-    let tips: Vec<Tip> = report
-        .fingers
-        .iter()
-        .chain(&report.pipette)
-        .map(|f| f.tip.clone())
-        .collect();
-    overlay::draw_tips(&mut img, &tips);
-    overlay::draw_spheres(&mut img, &report.spheres);
-
+        sweep.stack_ms,
+    )?;
     // The overlay shows the result's pixels; the report the reference's.
     if let Some(rect) = sweep.crop {
         report.uncrop(rect);
@@ -365,8 +250,6 @@ pub fn run(args: LocateArgs) -> Result<()> {
     if args.um_per_px.is_none() && sweep.scene.is_none() {
         eprintln!("warning: no --um-per-px given: positions in µm assume 1 µm per pixel");
     }
-    let (w, h) = img.dimensions();
-    let frame = Frame::rgb8(w, h, img.into_raw())?;
     match report.write(&args.out, &frame) {
         Ok(_) => {}
         // The one error on `out` itself: it could not be created.

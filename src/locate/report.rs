@@ -15,11 +15,47 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::ltpm::{self, LtpmReport};
-use super::{Layout, Method, SphereFound, Tip};
+use std::time::Instant;
+
+use super::ltpm::{self, LtpmParams, LtpmReport};
+use super::silhouette::{self, SilhouetteParams};
+use super::spheres::{self, SphereParams};
+use super::template::{self, TemplateParams, TipTemplate};
+use super::{overlay, Geometry, Layout, Method, SphereFound, Tip};
 use crate::error::{Error, Result};
 use crate::frame::Frame;
 use crate::io;
+use crate::stack::StackResult;
+
+/// The silhouette tips of the sweep's `frames` (paper A §V.A), or with the
+/// template method each tip's template taken once from its silhouette tip
+/// (step 1) and found again in the sweep.
+fn tips_from_frames(
+    method: Method,
+    layout: Layout,
+    result: &StackResult,
+    frames: &[Frame],
+    geom: &Geometry,
+) -> Result<Vec<Tip>> {
+    let params = SilhouetteParams {
+        layout,
+        ..SilhouetteParams::default()
+    };
+    let tips = silhouette::locate_needles(&result.aif, frames, geom, &params)?;
+    if method != Method::Template {
+        return Ok(tips);
+    }
+    let tp = TemplateParams {
+        layout,
+        ..TemplateParams::default()
+    };
+    tips.into_iter()
+        .map(|t| {
+            let tpl = TipTemplate::capture(&t.name, &result.aif, t.tip_px, &tp)?;
+            template::locate_with_template(&tpl, &result.aif, frames, geom, &tp)
+        })
+        .collect()
+}
 
 /// The report's file name.
 pub const LOCATE_JSON: &str = "locate.json";
@@ -106,7 +142,146 @@ pub struct LocateTimings {
     pub spheres: f64,
 }
 
+/// Which searches `locate` runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Wanted {
+    pub fingers: bool,
+    pub pipette: bool,
+    pub spheres: bool,
+}
+
+impl Wanted {
+    /// Nothing asked for means the fingers and the spheres.
+    pub fn or_default(self) -> Self {
+        if self == Wanted::default() {
+            Wanted {
+                fingers: true,
+                pipette: false,
+                spheres: true,
+            }
+        } else {
+            self
+        }
+    }
+}
+
+/// `locate`'s choice of method and layout: the layout from the method
+/// (silhouette and template: horizontal, LTPM: vertical), else horizontal for
+/// paper A's needles, else vertical; the method from the layout.
+pub fn choose(method: Option<Method>, layout: Option<Layout>, needles: bool) -> (Method, Layout) {
+    let layout = layout.unwrap_or(match (method, needles) {
+        (Some(Method::Silhouette | Method::Template), _) => Layout::Horizontal,
+        (Some(Method::Ltpm), _) => Layout::Vertical,
+        (None, true) => Layout::Horizontal,
+        _ => Layout::Vertical,
+    });
+    let method = method.unwrap_or(match layout {
+        Layout::Horizontal => Method::Silhouette,
+        Layout::Vertical => Method::Ltpm,
+    });
+    (method, layout)
+}
+
 impl LocateReport {
+    /// Locates what `wanted` asks for in `result` (the silhouette and
+    /// template methods also need the sweep's `frames`), as `allfocus
+    /// locate` does: a report with the tips, the pipette, the spheres and
+    /// why anything was not found, and the overlay (the AIF with the LTPM
+    /// lines, tips and circles). `stack_ms` is the stacking's time.
+    pub fn search(
+        method: Method,
+        layout: Layout,
+        result: &StackResult,
+        frames: Option<&[Frame]>,
+        geom: &Geometry,
+        wanted: Wanted,
+        stack_ms: f64,
+    ) -> Result<(LocateReport, Frame)> {
+        let wanted = wanted.or_default();
+        let mut report = LocateReport {
+            method,
+            layout,
+            width: result.width,
+            height: result.height,
+            um_per_px: geom.um_per_px,
+            swing_um: geom.swing_um,
+            planes: geom.planes,
+            fingers: Vec::new(),
+            pipette: None,
+            spheres: Vec::new(),
+            not_found: Default::default(),
+            timings_ms: LocateTimings {
+                stack: stack_ms,
+                ..LocateTimings::default()
+            },
+            crop: None,
+        };
+        let mut lines = Vec::new();
+        let start = Instant::now();
+        if wanted.fingers {
+            let found = match method {
+                Method::Ltpm => ltpm::analyse(result, geom, &LtpmParams::default()).map(|r| {
+                    lines.extend(r.lines.iter().copied());
+                    FingerEntry::from_ltpm(r)
+                }),
+                Method::Silhouette | Method::Template => {
+                    let frames = frames.ok_or_else(|| {
+                        Error::InvalidParameter(
+                            "the silhouette and template methods need the focal images, not a stack result folder".into(),
+                        )
+                    })?;
+                    tips_from_frames(method, layout, result, frames, geom)
+                        .map(|t| t.into_iter().map(FingerEntry::plain).collect())
+                }
+            };
+            match found {
+                Ok(f) => report.fingers = f,
+                Err(e) => {
+                    report.not_found.insert("fingers".into(), e.to_string());
+                }
+            }
+        }
+        if wanted.pipette {
+            let params = LtpmParams {
+                pipette: true,
+                ..LtpmParams::default()
+            };
+            match ltpm::analyse(result, geom, &params) {
+                Ok(r) => {
+                    lines.extend(r.lines.iter().copied());
+                    report.pipette = FingerEntry::from_ltpm(r).into_iter().next();
+                }
+                Err(e) => {
+                    report.not_found.insert("pipette".into(), e.to_string());
+                }
+            }
+        }
+        report.timings_ms.fingers = start.elapsed().as_secs_f64() * 1e3;
+        if wanted.spheres {
+            let start = Instant::now();
+            match spheres::locate_spheres(result, geom, &SphereParams::default()) {
+                Ok(s) => report.spheres = s,
+                Err(e) => {
+                    report.not_found.insert("spheres".into(), e.to_string());
+                }
+            }
+            report.timings_ms.spheres = start.elapsed().as_secs_f64() * 1e3;
+        }
+        // The overlay: lines by type, tips, circles.
+        let mut img = overlay::base(&result.aif);
+        overlay::draw_lines(&mut img, &lines);
+        let tips: Vec<Tip> = report
+            .fingers
+            .iter()
+            .chain(&report.pipette)
+            .map(|f| f.tip.clone())
+            .collect();
+        overlay::draw_tips(&mut img, &tips);
+        overlay::draw_spheres(&mut img, &report.spheres);
+        let (w, h) = img.dimensions();
+        Ok((report, Frame::rgb8(w, h, img.into_raw())?))
+    }
+
     /// Moves every position found in a result cropped to `rect` (its
     /// pixels) into the reference frame's coordinates: `rect`'s origin
     /// added to the pixel positions and lines, times the pixel size to the
