@@ -135,6 +135,16 @@
 #define AF_ON_CLOSE_DISCARD 1
 
 /*
+ `af_pipeline_set_max_latency_ms`: two sweep periods, measured (the default).
+ */
+#define AF_MAX_LATENCY_TWO_SWEEPS UINT32_MAX
+
+/*
+ `af_pipeline_set_max_latency_ms`: no bound.
+ */
+#define AF_MAX_LATENCY_NONE 0
+
+/*
  `AfResult::direction`.
  */
 #define AF_DIRECTION_UNKNOWN 0
@@ -435,6 +445,30 @@ int32_t af_pipeline_wait(struct AfPipeline *pipeline, uint32_t timeout_ms, struc
  `pipeline` must be null or a live handle; `out` null or writable.
  */
 int32_t af_pipeline_stats(struct AfPipeline *pipeline, struct AfStats *out);
+
+/*
+ Bounds every result's latency (from the sweep's last frame pushed to the
+ result ready) to `ms` milliseconds: a sweep the worker predicts later is
+ shed whole, early (counted in `sweeps_dropped` and by
+ `af_pipeline_shed_sweeps`). `AF_MAX_LATENCY_NONE` (0): no bound;
+ `AF_MAX_LATENCY_TWO_SWEEPS`: two sweep periods, measured from the push
+ times (the default of every pipeline). No bound applies under `AF_BLOCK`.
+ Takes effect from the next frame the worker takes.
+
+ # Safety
+ `pipeline` must be null or a live handle.
+ */
+int32_t af_pipeline_set_max_latency_ms(struct AfPipeline *pipeline, uint32_t ms);
+
+/*
+ Copies into `*out` how many sweeps were shed to keep within the latency
+ bound (`af_pipeline_set_max_latency_ms`; also counted in
+ `AfStats::sweeps_dropped`, their frames in `dropped_frames`).
+
+ # Safety
+ `pipeline` must be null or a live handle; `out` null or writable.
+ */
+int32_t af_pipeline_shed_sweeps(struct AfPipeline *pipeline, uint64_t *out);
 
 /*
  The message of the last failed call on this thread ("" if none). The

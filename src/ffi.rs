@@ -26,8 +26,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use crate::acquire::{
-    AcquireConfig, BackPressure, Duplicates, OnClose, OutOfRange, Pipeline, Pushed, Results,
-    StridedFrame, SweepDirection, SweepEnd, SweepResult,
+    AcquireConfig, BackPressure, Duplicates, MaxLatency, OnClose, OutOfRange, Pipeline, Pushed,
+    Results, StridedFrame, SweepDirection, SweepEnd, SweepResult,
 };
 use crate::align::table::AlignTable;
 use crate::error::Error;
@@ -92,6 +92,11 @@ pub const AF_OUT_OF_RANGE_CLAMP: u32 = 1;
 pub const AF_ON_CLOSE_EMIT: u32 = 0;
 /// Discard the sweep in progress.
 pub const AF_ON_CLOSE_DISCARD: u32 = 1;
+
+/// `af_pipeline_set_max_latency_ms`: two sweep periods, measured (the default).
+pub const AF_MAX_LATENCY_TWO_SWEEPS: u32 = u32::MAX;
+/// `af_pipeline_set_max_latency_ms`: no bound.
+pub const AF_MAX_LATENCY_NONE: u32 = 0;
 
 /// `AfResult::direction`.
 pub const AF_DIRECTION_UNKNOWN: u32 = 0;
@@ -704,6 +709,51 @@ pub unsafe extern "C" fn af_pipeline_stats(pipeline: *mut AfPipeline, out: *mut 
         };
         // SAFETY: checked non-null; the caller guarantees it is writable.
         unsafe { out.write(stats) };
+        Ok(AF_OK)
+    })
+}
+
+/// Bounds every result's latency (from the sweep's last frame pushed to the
+/// result ready) to `ms` milliseconds: a sweep the worker predicts later is
+/// shed whole, early (counted in `sweeps_dropped` and by
+/// `af_pipeline_shed_sweeps`). `AF_MAX_LATENCY_NONE` (0): no bound;
+/// `AF_MAX_LATENCY_TWO_SWEEPS`: two sweep periods, measured from the push
+/// times (the default of every pipeline). No bound applies under `AF_BLOCK`.
+/// Takes effect from the next frame the worker takes.
+///
+/// # Safety
+/// `pipeline` must be null or a live handle.
+#[no_mangle]
+pub unsafe extern "C" fn af_pipeline_set_max_latency_ms(pipeline: *mut AfPipeline, ms: u32) -> i32 {
+    guard(|| {
+        // SAFETY: see the function's contract.
+        let p = unsafe { handle(pipeline) }?;
+        let max = match ms {
+            AF_MAX_LATENCY_TWO_SWEEPS => MaxLatency::TwoSweeps,
+            ms => MaxLatency::from_ms(ms as f64).map_err(fail)?,
+        };
+        lock(&p.producer).set_max_latency(max).map_err(fail)?;
+        Ok(AF_OK)
+    })
+}
+
+/// Copies into `*out` how many sweeps were shed to keep within the latency
+/// bound (`af_pipeline_set_max_latency_ms`; also counted in
+/// `AfStats::sweeps_dropped`, their frames in `dropped_frames`).
+///
+/// # Safety
+/// `pipeline` must be null or a live handle; `out` null or writable.
+#[no_mangle]
+pub unsafe extern "C" fn af_pipeline_shed_sweeps(pipeline: *mut AfPipeline, out: *mut u64) -> i32 {
+    guard(|| {
+        // SAFETY: see the contract.
+        let p = unsafe { handle(pipeline) }?;
+        if out.is_null() {
+            return Err(null("out"));
+        }
+        let shed = lock(&p.consumer).results.stats().shed_sweeps;
+        // SAFETY: checked non-null; the caller guarantees it is writable.
+        unsafe { out.write(shed) };
         Ok(AF_OK)
     })
 }

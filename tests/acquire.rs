@@ -1,17 +1,20 @@
 //! The acquisition front end: z binning and sweep segmentation on scripted z
 //! sequences, z-tagged pushes against the plane-indexed stacker, strided
 //! against packed buffers, the back-pressure policies under a deliberately
-//! slow worker, close semantics, and a `push` that neither blocks nor
-//! allocates when it must not.
+//! slow worker, the latency bound on a fake clock and a deliberately slow
+//! stacker, close semantics, and a `push` that neither blocks nor allocates
+//! when it must not.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use allfocus::acquire::{
-    AcquireConfig, Action, BackPressure, Duplicates, OnClose, OutOfRange, Pipeline, Pushed,
-    Segmenter, Skip, StridedFrame, SweepDirection, SweepEnd, SweepResult, ZBins,
+    AcquireConfig, Action, BackPressure, Clock, Duplicates, MaxLatency, OnClose, OutOfRange,
+    Pipeline, Pushed, Segmenter, Skip, Stats, StridedFrame, SweepDirection, SweepEnd, SweepResult,
+    Work, WorkHook, ZBins,
 };
 use allfocus::{Backend, Error, Frame, PixelFormat, Pixels, StackConfig, StackResult, Stacker};
 
@@ -588,6 +591,8 @@ fn slow_worker(
     let mut c = acquire_config(stack);
     c.back_pressure = policy;
     c.ring_frames = 4;
+    // The ring's policies alone (the latency bound has tests of its own).
+    c.max_latency = MaxLatency::Unbounded;
     let seen = Arc::new(Mutex::new(Vec::new()));
     let log = seen.clone();
     let (entered, stalled) = std::sync::mpsc::channel();
@@ -713,6 +718,150 @@ fn push_does_not_allocate() {
         assert_eq!(allocations() - before, 0, "{policy:?}");
         p.close().unwrap();
     }
+}
+
+// ---------------------------------------------------------------------------
+// The latency bound, on a fake clock and a deliberately slow stacker.
+
+/// Fake time: the test sets it while pushing; the worker's reads wait until
+/// the test opens the gate, and from then on only the worker's (fake) work
+/// advances it, so every decision is the same on every run.
+struct FakeTime {
+    base: Instant,
+    ns: AtomicU64,
+    open: AtomicBool,
+}
+
+impl FakeTime {
+    fn new() -> Arc<Self> {
+        Arc::new(FakeTime {
+            base: Instant::now(),
+            ns: AtomicU64::new(0),
+            open: AtomicBool::new(false),
+        })
+    }
+
+    fn set(&self, t: Duration) {
+        self.ns.store(t.as_nanos() as u64, Ordering::SeqCst);
+    }
+
+    fn advance(&self, d: Duration) {
+        self.ns.fetch_add(d.as_nanos() as u64, Ordering::SeqCst);
+    }
+
+    fn clock(self: &Arc<Self>) -> Clock {
+        let t = self.clone();
+        Clock::new(move || {
+            if std::thread::current().name() == Some("allfocus-acquire") {
+                while !t.open.load(Ordering::SeqCst) {
+                    std::thread::yield_now();
+                }
+            }
+            t.base + Duration::from_nanos(t.ns.load(Ordering::SeqCst))
+        })
+    }
+
+    /// A stacker taking `frame` per frame and `finish` per finish.
+    fn slow_stacker(self: &Arc<Self>, frame: Duration, finish: Duration) -> WorkHook {
+        let t = self.clone();
+        WorkHook::new(move |w| {
+            t.advance(match w {
+                Work::Frame => frame,
+                Work::Finish => finish,
+            })
+        })
+    }
+}
+
+const MS: Duration = Duration::from_millis(1);
+
+/// Eight up-sweeps of 8 planes pushed 1 ms apart (a sweep period of 8 ms)
+/// while the worker is held, as if descheduled, then the worker released at
+/// t = 63 ms with a stacker taking 0.5 ms a frame and 1 ms a finish: it
+/// cannot deliver the old sweeps in time. Returns the results and the stats.
+fn stalled_worker(policy: BackPressure, max: MaxLatency) -> (Vec<SweepResult>, Stats) {
+    let n = 8;
+    let stack = stack_config(16, 12, PixelFormat::Gray8, n);
+    let f = frames(16, 12, n, PixelFormat::Gray8, 3);
+    let time = FakeTime::new();
+    let mut c = acquire_config(stack);
+    c.back_pressure = policy;
+    c.duplicates = Duplicates::KeepFirst;
+    c.ring_frames = 128;
+    c.result_queue = 16;
+    c.max_latency = max;
+    c.clock = time.clock();
+    c.work_hook = Some(time.slow_stacker(MS / 2, MS));
+    let mut p = Pipeline::new(c).unwrap();
+    for i in 0..8 * n {
+        time.set(i as u32 * MS);
+        let k = i % n;
+        p.push(&f[k], 2.0 * k as f32).unwrap();
+    }
+    time.open.store(true, Ordering::SeqCst);
+    let closed = p.close().unwrap();
+    (closed.results, closed.stats)
+}
+
+fn swept(results: &[SweepResult]) -> Vec<(u64, u32)> {
+    results
+        .iter()
+        .map(|r| (r.sweep, r.result.planes_pushed))
+        .collect()
+}
+
+#[test]
+fn late_sweeps_are_shed_early_and_every_result_is_in_time() {
+    let bound = 16 * MS;
+    for policy in [BackPressure::DropOldestSweep, BackPressure::DropNewestFrame] {
+        let (results, s) = stalled_worker(policy, MaxLatency::Within(bound));
+        // Sweeps 0-5 would come 23-56 ms after their last frame: shed at
+        // their first frame, before any work. Sweeps 6 and 7 come whole.
+        assert_eq!(swept(&results), [(6, 8), (7, 8)], "{policy:?}");
+        for r in &results {
+            assert!(r.latency() <= bound, "{policy:?}: {:?}", r.latency());
+        }
+        assert_eq!(s.shed_sweeps, 6, "{s:?}");
+        assert_eq!(s.sweeps_dropped, 6);
+        assert_eq!((s.dropped_frames, s.frames_stacked), (48, 16));
+        assert_eq!(s.unaccounted(), 0, "{s:?}");
+    }
+}
+
+#[test]
+fn without_a_bound_or_under_block_every_sweep_comes_late() {
+    for (policy, max) in [
+        (BackPressure::DropOldestSweep, MaxLatency::Unbounded),
+        (BackPressure::Block, MaxLatency::Within(16 * MS)),
+    ] {
+        let (results, s) = stalled_worker(policy, max);
+        assert_eq!(results.len(), 8, "{policy:?}");
+        assert_eq!(
+            (s.shed_sweeps, s.sweeps_dropped, s.dropped_frames),
+            (0, 0, 0)
+        );
+        // Sweep 0: its last frame at 7 ms, its result after 64 frames and
+        // a finish, from 63 ms on.
+        assert_eq!(
+            results[0].latency(),
+            56 * MS + 8 * MS / 2 + MS,
+            "{policy:?}"
+        );
+    }
+}
+
+#[test]
+fn the_default_bound_is_two_measured_sweep_periods() {
+    let (results, s) = stalled_worker(BackPressure::DropOldestSweep, MaxLatency::TwoSweeps);
+    // Sweep 0 is delivered late: the period is known only once a second
+    // sweep has started. Then the bound is 16 ms and sweeps 1-6 are shed.
+    assert_eq!(swept(&results), [(0, 8), (7, 8)]);
+    assert!(
+        results[1].latency() <= 16 * MS,
+        "{:?}",
+        results[1].latency()
+    );
+    assert_eq!((s.shed_sweeps, s.unaccounted()), (6, 0));
 }
 
 /// Share of pixels inside `rect` whose k* equals `b`'s, and the AIF's PSNR

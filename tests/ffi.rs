@@ -133,6 +133,7 @@ fn c_example_builds_and_runs() {
         line("frames_in="),
         "frames_in=60 stacked=60 dropped=0 sweeps_out=2"
     );
+    assert_eq!(line("shed_sweeps="), "shed_sweeps=0");
     assert!(line("push to a null pipeline").starts_with(&format!(
         "push to a null pipeline -> {AF_ERR_NULL} (pipeline is a null pointer)"
     )));
@@ -356,5 +357,60 @@ fn an_align_table_warps_every_frame_before_stacking() {
             AF_ERR_NULL
         );
         assert!(last_error().contains("table_path"));
+    }
+}
+
+#[test]
+fn the_latency_bound_is_set_and_shed_sweeps_read_through_the_abi() {
+    let mut config = default_config();
+    config.back_pressure = AF_DROP_NEWEST_FRAME;
+    // SAFETY: valid pointers or null, as the ABI allows; destroyed once.
+    unsafe {
+        let mut shed = 7u64;
+        assert_eq!(
+            af_pipeline_set_max_latency_ms(ptr::null_mut(), 5),
+            AF_ERR_NULL
+        );
+        assert_eq!(
+            af_pipeline_shed_sweeps(ptr::null_mut(), &mut shed),
+            AF_ERR_NULL
+        );
+        let mut p: *mut AfPipeline = ptr::null_mut();
+        assert_eq!(af_pipeline_create(&config, &mut p), AF_OK);
+        assert_eq!(af_pipeline_shed_sweeps(p, ptr::null_mut()), AF_ERR_NULL);
+        for ms in [
+            10_000,
+            AF_MAX_LATENCY_NONE,
+            AF_MAX_LATENCY_TWO_SWEEPS,
+            60_000,
+        ] {
+            assert_eq!(af_pipeline_set_max_latency_ms(p, ms), AF_OK, "{ms}");
+        }
+        // Beyond a day: rejected, the bound in force stays.
+        assert_eq!(
+            af_pipeline_set_max_latency_ms(p, 100_000_000),
+            AF_ERR_INVALID
+        );
+        assert!(last_error().contains("max latency"), "{}", last_error());
+        let (w, h) = (config.width as usize, config.height as usize);
+        let buf = vec![0u8; w * h * 2];
+        let d = config.swing_um / config.planes as f32;
+        for k in 0..config.planes {
+            let z = (k as f32 + 0.5) * d;
+            assert_eq!(
+                af_pipeline_push(p, buf.as_ptr(), buf.len(), w * 2, z),
+                AF_OK
+            );
+        }
+        let mut r = std::mem::zeroed::<AfResult>();
+        assert_eq!(af_pipeline_wait(p, 10_000, &mut r), AF_OK);
+        // One sweep well within 60 s: nothing shed.
+        assert!(r.latency_us < 60e6);
+        assert_eq!(af_pipeline_close(p), AF_OK);
+        assert_eq!(af_pipeline_shed_sweeps(p, &mut shed), AF_OK);
+        let mut s = AfStats::default();
+        assert_eq!(af_pipeline_stats(p, &mut s), AF_OK);
+        assert_eq!((shed, s.sweeps_dropped, s.sweeps_out), (0, 0, 1));
+        af_pipeline_destroy(p);
     }
 }

@@ -70,6 +70,10 @@ int main(void) {
 
     AfPipeline *pipeline = NULL;
     check(af_pipeline_create(&config, &pipeline), "af_pipeline_create");
+    /* Results at most 500 ms after their sweep's last frame, sweeps predicted
+     * later shed early (the default is two sweep periods; under AF_BLOCK, as
+     * here, no bound applies: the camera stalls instead). */
+    check(af_pipeline_set_max_latency_ms(pipeline, 500), "af_pipeline_set_max_latency_ms");
 
     uint8_t *frames = malloc((size_t)PLANES * STRIDE * HEIGHT);
     if (!frames) return 1;
@@ -108,6 +112,9 @@ int main(void) {
     printf("frames_in=%llu stacked=%llu dropped=%llu sweeps_out=%llu\n",
            (unsigned long long)stats.frames_in, (unsigned long long)stats.frames_stacked,
            (unsigned long long)stats.dropped_frames, (unsigned long long)stats.sweeps_out);
+    uint64_t shed = 0;
+    check(af_pipeline_shed_sweeps(pipeline, &shed), "af_pipeline_shed_sweeps");
+    printf("shed_sweeps=%llu\n", (unsigned long long)shed);
 
     /* Errors are codes plus a message; nothing crashes. The message is read
      * after the call (it lives until the thread's next failing call). */

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::{AcquireConfig, BackPressure, Duplicates, Pipeline, Stats, SweepResult};
+use super::{AcquireConfig, BackPressure, Duplicates, MaxLatency, Pipeline, Stats, SweepResult};
 use crate::align::table::AlignTable;
 use crate::error::{Error, Result};
 use crate::frame::Frame;
@@ -208,6 +208,10 @@ pub struct LiveOptions {
     pub realtime_camera: bool,
     /// [`crate::acquire::AcquireConfig::align_table`].
     pub align_table: Option<Arc<AlignTable>>,
+    /// [`crate::acquire::AcquireConfig::max_latency`]; the default
+    /// [`MaxLatency::TwoSweeps`] is two sweep periods at `fps` from the
+    /// first frame on (the camera's rate is known here).
+    pub max_latency: MaxLatency,
 }
 
 impl Default for LiveOptions {
@@ -225,6 +229,7 @@ impl Default for LiveOptions {
             snapshots: None,
             snapshot_every_s: 1.0,
             align_table: None,
+            max_latency: MaxLatency::TwoSweeps,
         }
     }
 }
@@ -266,8 +271,14 @@ pub struct LiveReport {
     pub frames: u64,
     /// Results received.
     pub sweeps: u64,
-    /// Frames dropped by back-pressure.
+    /// Frames dropped by back-pressure or shed with their sweep.
     pub dropped_frames: u64,
+    /// Sweeps shed to keep every result within `max_latency_ms` (also in
+    /// `stats.sweeps_dropped`).
+    pub shed_sweeps: u64,
+    /// The latency bound that applied, ms (`None`: no bound, or
+    /// [`BackPressure::Block`]).
+    pub max_latency_ms: Option<f64>,
     /// From a sweep's last frame pushed to its result ready, ms (warm-up
     /// sweeps left out).
     pub latency_ms: Percentiles,
@@ -328,12 +339,22 @@ pub fn run(
     if let Some(n) = opts.ring_frames {
         config.ring_frames = n;
     }
+    config.max_latency = match opts.max_latency {
+        MaxLatency::TwoSweeps => {
+            MaxLatency::Within(2 * interval_of(opts.fps).mul_f64(camera.frames_per_sweep() as f64))
+        }
+        m => m,
+    };
+    let max_latency_ms = match (config.max_latency, config.back_pressure) {
+        (_, BackPressure::Block) => None,
+        (m, _) => m.bound(None).map(|d| d.as_secs_f64() * 1e3),
+    };
     let ring_frames = config.ring_frames;
     let pipeline = Pipeline::new(config)?;
     let backend = format!("{:?}", opts.backend).to_lowercase();
     let results = pipeline.results();
     let total = (opts.fps * opts.seconds).round().max(1.0) as u64;
-    let interval = Duration::from_secs_f64(1.0 / opts.fps);
+    let interval = interval_of(opts.fps);
     if let Some(dir) = &opts.snapshots {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
@@ -402,6 +423,8 @@ pub fn run(
             frames,
             sweeps: received,
             dropped_frames: stats.dropped_frames,
+            shed_sweeps: stats.shed_sweeps,
+            max_latency_ms,
             latency_ms: Percentiles::of(&mut latency_ms),
             push_us: Percentiles::of(&mut push_us),
             sweeps_per_s: received as f64 / elapsed,
@@ -424,6 +447,11 @@ pub fn run(
             stats,
         })
     })
+}
+
+/// The camera's frame interval at `fps` (checked by [`run`]).
+fn interval_of(fps: f64) -> Duration {
+    Duration::from_secs_f64(1.0 / fps)
 }
 
 /// Writes `aif_NNN.png` and `height_NNN.png` into `dir`.

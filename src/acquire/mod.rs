@@ -60,6 +60,7 @@
 //! reversal or by z leaving the range is known to have ended only on the next
 //! frame (one frame interval later).
 
+mod latency;
 pub mod live;
 mod policy;
 mod ring;
@@ -72,6 +73,9 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, Sender};
 
+pub use latency::MaxLatency;
+#[doc(hidden)]
+pub use latency::{Clock, Work, WorkHook};
 pub use policy::{BackPressure, Duplicates, OnClose, OutOfRange, Stats};
 pub use ring::{bytes_per_pixel, StridedFrame};
 pub use segment::{Action, Ended, Segmenter, Skip, Step, SweepDirection, SweepEnd, ZBins};
@@ -80,6 +84,7 @@ pub use worker::global_sharpness;
 use crate::align::table::AlignTable;
 use crate::error::{Error, Result};
 use crate::stack::{Backend, StackConfig, StackResult, Stacker};
+use latency::SharedBound;
 use policy::{add, Counters};
 use ring::{Item, Ring, Slot};
 use worker::{Sink, Worker};
@@ -127,6 +132,16 @@ pub struct AcquireConfig {
     /// frame is warped by its plane's transform before it is stacked
     /// ([`Stacker::push_warped`]). Checked against `stack` (N and size).
     pub align_table: Option<Arc<AlignTable>>,
+    /// How late a result may be (default [`MaxLatency::TwoSweeps`]): a sweep
+    /// whose result the worker predicts later than this is shed whole, early
+    /// (counted in [`Stats::shed_sweeps`]). Not under [`BackPressure::Block`].
+    pub max_latency: MaxLatency,
+    /// The time source (tests inject a fake one).
+    #[doc(hidden)]
+    pub clock: Clock,
+    /// Called on the worker after each piece of work (tests: a slow stacker).
+    #[doc(hidden)]
+    pub work_hook: Option<WorkHook>,
 }
 
 impl AcquireConfig {
@@ -149,7 +164,17 @@ impl AcquireConfig {
             on_close: OnClose::Emit,
             idle_flush: true,
             align_table: None,
+            max_latency: MaxLatency::TwoSweeps,
+            clock: Clock::default(),
+            work_hook: None,
         }
+    }
+
+    /// The configuration with results bounded to `max` after their sweep's
+    /// last frame ([`AcquireConfig::max_latency`]).
+    pub fn with_max_latency(mut self, max: Duration) -> Self {
+        self.max_latency = MaxLatency::Within(max);
+        self
     }
 
     /// The configuration with frames warped by `table` before stacking.
@@ -188,7 +213,7 @@ impl AcquireConfig {
         if let Some(t) = &self.align_table {
             t.check(&self.stack)?;
         }
-        Ok(())
+        self.max_latency.validate()
     }
 }
 
@@ -249,6 +274,7 @@ pub struct Closed {
 pub(crate) struct Shared {
     pub ring: Ring,
     pub counters: Counters,
+    pub max_latency: SharedBound,
     last_error: Mutex<Option<String>>,
 }
 
@@ -406,18 +432,10 @@ impl Pipeline {
         let shared = Arc::new(Shared {
             ring: Ring::new(config.ring_frames, s.width, s.height, s.format)?,
             counters: Counters::default(),
+            max_latency: SharedBound::new(config.max_latency),
             last_error: Mutex::new(None),
         });
-        let hold_back = config.duplicates == Duplicates::KeepSharper;
-        let worker = Worker::new(
-            shared.clone(),
-            stacker,
-            config.min_planes,
-            hold_back,
-            config.idle_flush,
-            config.align_table.clone(),
-            sink,
-        );
+        let worker = Worker::new(shared.clone(), stacker, &config, sink);
         let handle = std::thread::Builder::new()
             .name("allfocus-acquire".into())
             .spawn(move || worker.run())
@@ -441,6 +459,15 @@ impl Pipeline {
         &self.config
     }
 
+    /// Changes [`AcquireConfig::max_latency`] from the next frame the
+    /// worker takes on.
+    pub fn set_max_latency(&mut self, max: MaxLatency) -> Result<()> {
+        max.validate()?;
+        self.shared.max_latency.set(max);
+        self.config.max_latency = max;
+        Ok(())
+    }
+
     /// The segmenter's state (current sweep, direction).
     pub fn segmenter(&self) -> &Segmenter {
         &self.segmenter
@@ -451,7 +478,7 @@ impl Pipeline {
     /// under [`BackPressure::Block`]. Errors: a frame of another size or
     /// format, or a pipeline that has stopped.
     pub fn push<'a>(&mut self, frame: impl Into<StridedFrame<'a>>, z_um: f32) -> Result<Pushed> {
-        let pushed_at = Instant::now();
+        let pushed_at = self.config.clock.now();
         let frame = frame.into();
         let s = &self.config.stack;
         if frame.width() != s.width || frame.height() != s.height {
@@ -534,6 +561,11 @@ impl Pipeline {
             return Ok(Pushed::Dropped);
         }
         let mut st = ring.lock();
+        if st.shed == Some(sweep) {
+            drop(st);
+            add(&c.dropped_frames, 1);
+            return Ok(Pushed::Dropped);
+        }
         let mut blocked: Option<Instant> = None;
         let mut buffer = loop {
             if !st.worker_alive {
@@ -580,12 +612,17 @@ impl Pipeline {
             ring.give_back(buffer);
             return Err(e);
         }
-        let queued = ring.enqueue([Item::Frame(Slot {
+        let slot = Slot {
             frame: buffer,
             sweep,
             plane,
             pushed_at,
-        })]);
+        };
+        // None: the worker shed the sweep during the copy.
+        let Some(queued) = ring.enqueue_frame(slot) else {
+            add(&c.dropped_frames, 1);
+            return Ok(Pushed::Dropped);
+        };
         add(&c.frames_queued, 1);
         c.ring_high_water
             .fetch_max(queued as u64, std::sync::atomic::Ordering::Relaxed);

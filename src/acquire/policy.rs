@@ -77,10 +77,16 @@ pub struct Stats {
     pub frames_queued: u64,
     /// Frames fed to the stacker.
     pub frames_stacked: u64,
-    /// Frames dropped by back-pressure (either drop policy), never stacked.
+    /// Frames dropped by back-pressure (either drop policy) or shed with
+    /// their sweep (the latency bound), never stacked.
     pub dropped_frames: u64,
-    /// Sweeps dropped whole or in part by [`BackPressure::DropOldestSweep`].
+    /// Sweeps dropped whole or in part by [`BackPressure::DropOldestSweep`]
+    /// or shed by the latency bound (`shed_sweeps`).
     pub sweeps_dropped: u64,
+    /// Sweeps shed, whole or in part, because their result would have come
+    /// later than [`super::AcquireConfig::max_latency`] (also counted in
+    /// `sweeps_dropped`, their frames in `dropped_frames`).
+    pub shed_sweeps: u64,
     /// Frames dropped because their plane was already filled.
     pub duplicates_dropped: u64,
     /// Frames that lost the sharpness comparison of [`Duplicates::KeepSharper`].
@@ -130,6 +136,7 @@ pub(crate) struct Counters {
     pub frames_stacked: AtomicU64,
     pub dropped_frames: AtomicU64,
     pub sweeps_dropped: AtomicU64,
+    pub shed_sweeps: AtomicU64,
     pub duplicates_dropped: AtomicU64,
     pub duplicates_replaced: AtomicU64,
     pub out_of_range: AtomicU64,
@@ -157,6 +164,7 @@ impl Counters {
             frames_stacked: g(&self.frames_stacked),
             dropped_frames: g(&self.dropped_frames),
             sweeps_dropped: g(&self.sweeps_dropped),
+            shed_sweeps: g(&self.shed_sweeps),
             duplicates_dropped: g(&self.duplicates_dropped),
             duplicates_replaced: g(&self.duplicates_replaced),
             out_of_range: g(&self.out_of_range),

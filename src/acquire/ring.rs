@@ -203,6 +203,9 @@ pub(crate) struct RingState {
     pub worker_waiting: bool,
     /// `push` is waiting for a free frame ([`super::BackPressure::Block`]).
     pub producer_waiting: bool,
+    /// The sweep the worker shed to keep within the latency bound: `push`
+    /// drops the rest of its frames.
+    pub shed: Option<u64>,
 }
 
 /// The ring: its state behind one lock, and two condition variables.
@@ -251,6 +254,7 @@ impl Ring {
                 worker_alive: true,
                 worker_waiting: false,
                 producer_waiting: false,
+                shed: None,
             }),
             work: Condvar::new(),
             space: Condvar::new(),
@@ -274,7 +278,14 @@ impl Ring {
     /// Queues items and wakes the worker if it waits; returns the number of
     /// frames now queued.
     pub fn enqueue(&self, items: impl IntoIterator<Item = Item>) -> usize {
-        let mut st = self.lock();
+        self.enqueue_locked(self.lock(), items)
+    }
+
+    fn enqueue_locked(
+        &self,
+        mut st: MutexGuard<'_, RingState>,
+        items: impl IntoIterator<Item = Item>,
+    ) -> usize {
         for item in items {
             if matches!(item, Item::Frame(_)) {
                 st.queued_frames += 1;
@@ -287,6 +298,36 @@ impl Ring {
             self.work.notify_one();
         }
         queued
+    }
+
+    /// Queues a frame as [`Ring::enqueue`] does, unless the worker shed its
+    /// sweep while it was being copied: then the frame goes back to the free
+    /// list and `None` is returned.
+    pub fn enqueue_frame(&self, slot: Slot) -> Option<usize> {
+        let mut st = self.lock();
+        if st.shed == Some(slot.sweep) {
+            st.free.push(slot.frame);
+            return None;
+        }
+        Some(self.enqueue_locked(st, [Item::Frame(slot)]))
+    }
+
+    /// Sheds `sweep` (the latency bound): its queued frames go back to the
+    /// free list and later ones are dropped at `push`. Returns how many
+    /// frames were freed.
+    pub fn shed(&self, sweep: u64) -> usize {
+        let mut st = self.lock();
+        let freed = st.remove_sweep(sweep);
+        st.shed = Some(sweep);
+        if st.worker_sweep == Some(sweep) {
+            st.worker_sweep = None;
+        }
+        let wake = st.producer_waiting && freed > 0;
+        drop(st);
+        if wake {
+            self.space.notify_one();
+        }
+        freed
     }
 
     /// The worker's next item, waiting for one; `None` once closing and
@@ -348,21 +389,7 @@ impl RingState {
             Item::Frame(s) => Some(s.sweep),
             _ => None,
         })?;
-        let mut dropped = 0;
-        for _ in 0..self.queue.len() {
-            let Some(item) = self.queue.pop_front() else {
-                break;
-            };
-            match item {
-                Item::Frame(s) if s.sweep == oldest => {
-                    self.free.push(s.frame);
-                    dropped += 1;
-                }
-                Item::End { sweep, .. } if sweep == oldest => {}
-                other => self.queue.push_back(other),
-            }
-        }
-        self.queued_frames -= dropped;
+        let dropped = self.remove_sweep(oldest);
         if self.worker_sweep == Some(oldest) {
             self.queue.push_front(Item::Discard {
                 sweep: oldest,
@@ -370,5 +397,26 @@ impl RingState {
             });
         }
         Some((oldest, dropped))
+    }
+
+    /// Takes every queued frame of `sweep` (and its End) back into the free
+    /// list, preserving the order of the rest; returns how many frames.
+    fn remove_sweep(&mut self, sweep: u64) -> usize {
+        let mut removed = 0;
+        for _ in 0..self.queue.len() {
+            let Some(item) = self.queue.pop_front() else {
+                break;
+            };
+            match item {
+                Item::Frame(s) if s.sweep == sweep => {
+                    self.free.push(s.frame);
+                    removed += 1;
+                }
+                Item::End { sweep: s, .. } if s == sweep => {}
+                other => self.queue.push_back(other),
+            }
+        }
+        self.queued_frames -= removed;
+        removed
     }
 }

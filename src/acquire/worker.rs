@@ -7,10 +7,11 @@ use std::time::Instant;
 
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 
+use super::latency::{Clock, Estimate, Work, WorkHook};
 use super::policy::add;
 use super::ring::{Item, Slot};
 use super::segment::{SweepDirection, SweepEnd};
-use super::{Shared, SweepResult};
+use super::{AcquireConfig, BackPressure, Duplicates, Shared, SweepResult};
 use crate::align::table::AlignTable;
 use crate::frame::{FrameView, PixelSlice};
 use crate::stack::{StackResult, Stacker};
@@ -77,6 +78,8 @@ struct Current {
     pending: Option<Pending>,
     first_at: Instant,
     last_at: Instant,
+    /// Frames of the sweep taken off the ring so far.
+    taken: usize,
 }
 
 pub(crate) struct Worker {
@@ -92,6 +95,13 @@ pub(crate) struct Worker {
     current: Option<Current>,
     /// A result whose buffers the next finish reuses.
     spare: Option<StackResult>,
+    clock: Clock,
+    work_hook: Option<WorkHook>,
+    /// Sweeps predicted late are shed (every policy but `Block`).
+    shedding: bool,
+    estimate: Estimate,
+    /// The last sweep shed: its frames are dropped.
+    shed: Option<u64>,
 }
 
 /// Marks the worker gone when its thread ends, however it ends, so that a
@@ -106,25 +116,28 @@ impl Drop for AliveGuard {
 }
 
 impl Worker {
-    pub fn new(
-        shared: Arc<Shared>,
-        stacker: Stacker,
-        min_planes: usize,
-        hold_back: bool,
-        idle_flush: bool,
-        align_table: Option<Arc<AlignTable>>,
-        sink: Sink,
-    ) -> Self {
+    pub fn new(shared: Arc<Shared>, stacker: Stacker, config: &AcquireConfig, sink: Sink) -> Self {
         Worker {
             shared,
             stacker,
-            min_planes,
-            hold_back,
-            idle_flush,
-            align_table,
+            min_planes: config.min_planes,
+            hold_back: config.duplicates == Duplicates::KeepSharper,
+            idle_flush: config.idle_flush,
+            align_table: config.align_table.clone(),
             sink,
             current: None,
             spare: None,
+            clock: config.clock.clone(),
+            work_hook: config.work_hook.clone(),
+            shedding: config.back_pressure != BackPressure::Block,
+            estimate: Estimate::new(config.stack.planes),
+            shed: None,
+        }
+    }
+
+    fn done(&self, w: Work) {
+        if let Some(h) = &self.work_hook {
+            h.call(w);
         }
     }
 
@@ -170,17 +183,60 @@ impl Worker {
     }
 
     fn on_frame(&mut self, slot: Slot) {
+        if self.shed == Some(slot.sweep) {
+            add(&self.shared.counters.dropped_frames, 1);
+            self.shared.ring.give_back(slot.frame);
+            return;
+        }
         if let Some(c) = self.current.as_ref().filter(|c| c.sweep != slot.sweep) {
             log::warn!("acquire: sweep {} had no end marker", c.sweep);
             self.finish(SweepEnd::Reversal, SweepDirection::Unknown);
         }
+        let taken_at = self.clock.now();
+        let before = self.current.as_ref().map(|c| c.taken);
+        self.estimate
+            .taken(slot.sweep, slot.pushed_at, before.is_none());
+        let lag = taken_at.saturating_duration_since(slot.pushed_at);
+        if self.shedding
+            && self
+                .estimate
+                .late(self.shared.max_latency.get(), lag, before.unwrap_or(0))
+        {
+            self.shed(slot);
+            return;
+        }
+        self.take(slot);
+        let cost = self.clock.now().saturating_duration_since(taken_at);
+        self.estimate.frame_cost(cost);
+    }
+
+    /// Sheds the sweep of `slot` to keep within the latency bound: its
+    /// queued frames are freed, later ones dropped at `push`, and the
+    /// stacker is reset if the sweep was begun.
+    fn shed(&mut self, slot: Slot) {
+        let c = &self.shared.counters;
+        let freed = self.shared.ring.shed(slot.sweep);
+        add(&c.dropped_frames, 1 + freed as u64);
+        add(&c.sweeps_dropped, 1);
+        add(&c.shed_sweeps, 1);
+        self.shared.ring.give_back(slot.frame);
+        self.shed = Some(slot.sweep);
+        if self.current.as_ref().is_some_and(|c| c.sweep == slot.sweep) {
+            self.discard(false);
+        }
+    }
+
+    /// Stacks the frame, or holds it back for a duplicate to replace.
+    fn take(&mut self, slot: Slot) {
         let cur = self.current.get_or_insert(Current {
             sweep: slot.sweep,
             pending: None,
             first_at: slot.pushed_at,
             last_at: slot.pushed_at,
+            taken: 0,
         });
         cur.last_at = cur.last_at.max(slot.pushed_at);
+        cur.taken += 1;
         if !self.hold_back {
             // No frame can replace this one: stack it now.
             self.stack(slot);
@@ -239,6 +295,7 @@ impl Worker {
             }
         }
         self.shared.ring.give_back(slot.frame);
+        self.done(Work::Frame);
     }
 
     fn take_spare(&mut self) -> Option<StackResult> {
@@ -253,10 +310,14 @@ impl Worker {
 
     /// Finishes the stacker into a reused result when there is one.
     fn finish_stacker(&mut self) -> Option<StackResult> {
+        let start = self.clock.now();
         let outcome = match self.take_spare() {
             Some(mut out) => self.stacker.finish_into(&mut out).map(|()| out),
             None => self.stacker.finish(),
         };
+        self.done(Work::Finish);
+        let cost = self.clock.now().saturating_duration_since(start);
+        self.estimate.finish_cost(cost);
         match outcome {
             Ok(out) => Some(out),
             Err(e) => {
@@ -294,7 +355,7 @@ impl Worker {
             result,
             first_frame_at: cur.first_at,
             last_frame_at: cur.last_at,
-            ready_at: Instant::now(),
+            ready_at: self.clock.now(),
         };
         self.deliver(out);
     }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use allfocus::acquire::live::{self, CameraOptions, LiveOptions, LiveReport, SimCamera};
-use allfocus::acquire::{BackPressure, Duplicates, SweepResult};
+use allfocus::acquire::{BackPressure, Duplicates, MaxLatency, SweepResult};
 use allfocus::align::table::AlignTable;
 use anyhow::{bail, Context, Result};
 
@@ -103,6 +103,11 @@ pub struct LiveArgs {
     /// Duplicate policy.
     #[arg(long, value_enum, default_value_t = DuplicatesArg::KeepSharper)]
     pub duplicates: DuplicatesArg,
+    /// Shed whole sweeps early, rather than deliver results later than MS
+    /// after their sweep's last frame (default: two sweep periods at --fps;
+    /// 0: no bound). Does not apply under --policy block.
+    #[arg(long, value_name = "MS")]
+    pub max_latency_ms: Option<f64>,
     /// Frame buffers in the ring (default: four sweeps, at most 64 MiB).
     #[arg(long, value_name = "FRAMES")]
     pub ring: Option<usize>,
@@ -172,7 +177,15 @@ pub fn run_live(args: &LiveArgs) -> Result<()> {
             t.elapsed().as_secs_f64()
         );
     }
+    let max_latency = match args.max_latency_ms {
+        None => MaxLatency::TwoSweeps,
+        Some(ms) => MaxLatency::from_ms(ms).context("--max-latency-ms")?,
+    };
+    if args.max_latency_ms.is_some() && args.policy == PolicyArg::Block {
+        eprintln!("note: --max-latency-ms does not apply under --policy block (the camera stalls)");
+    }
     let opts = LiveOptions {
+        max_latency,
         fps: args.fps,
         seconds: args.seconds,
         backend: args.backend,
@@ -279,12 +292,17 @@ fn print_summary(r: &LiveReport) {
         r.stacked_fps.round()
     );
     say!(
-        "dropped frames: {} (sweeps dropped {}, results dropped {}, late camera frames {})",
+        "dropped frames: {} (sweeps dropped {}, of them shed {}, results dropped {}, late camera frames {})",
         r.dropped_frames,
         r.stats.sweeps_dropped,
+        r.shed_sweeps,
         r.stats.results_dropped,
         r.late_frames
     );
+    match r.max_latency_ms {
+        Some(ms) => say!("latency bound: {ms:.1} ms (sweeps predicted later are shed)"),
+        None => say!("latency bound: none"),
+    }
     say!(
         "latency after a sweep's last frame: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms ({} warm-up sweeps left out)",
         r.latency_ms.p50,
