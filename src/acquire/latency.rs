@@ -273,10 +273,23 @@ impl Estimate {
         Duration::from_secs_f64(last + c + f)
     }
 
-    /// Whether such a sweep should be shed under `max`.
+    /// Whether such a sweep should be shed under `max`: predicted later than
+    /// the bound. Where even a sweep begun at once (no lag) would be later
+    /// than the bound, the bound cannot be met and shedding everything would
+    /// deliver nothing: then only sweeps predicted later than that fresh one
+    /// by a quarter period are shed, so results come as early as the stacker
+    /// allows.
     pub fn late(&self, max: MaxLatency, lag: Duration, before: usize) -> bool {
-        max.bound(self.period())
-            .is_some_and(|b| self.predict(lag, before) > b)
+        let Some(bound) = max.bound(self.period()) else {
+            return false;
+        };
+        let fresh = self.predict(Duration::ZERO, 0);
+        let limit = if fresh <= bound {
+            bound
+        } else {
+            fresh + self.period().unwrap_or(bound) / 4
+        };
+        self.predict(lag, before) > limit
     }
 }
 
@@ -326,17 +339,30 @@ mod tests {
 
     #[test]
     fn a_slow_worker_falls_behind_over_the_sweep() {
-        // Three times slower than the camera: a fresh sweep ends 2 periods late.
+        // Three times slower: a fresh sweep comes 22 ms late, more than two
+        // periods, and is stacked anyway; one begun 5 ms behind it is shed.
         let e = measured(10, MS, 3 * MS, MS);
         let t = e.predict(Duration::ZERO, 0);
         assert!((t.as_secs_f64() - 22.0e-3).abs() < 1e-6, "{t:?}");
-        assert!(e.late(MaxLatency::TwoSweeps, Duration::ZERO, 0));
-        assert!(!e.late(MaxLatency::Within(30 * MS), Duration::ZERO, 0));
+        assert!(!e.late(MaxLatency::TwoSweeps, Duration::ZERO, 0));
+        assert!(e.late(MaxLatency::TwoSweeps, 5 * MS, 0));
+        assert!(!e.late(MaxLatency::Within(30 * MS), 5 * MS, 0));
         // Twice slower: a fresh sweep makes it, one begun 12 ms late does not.
         let e = measured(10, MS, 2 * MS, MS);
         assert!(!e.late(MaxLatency::TwoSweeps, Duration::ZERO, 0));
         assert!(e.late(MaxLatency::TwoSweeps, 12 * MS, 0));
         assert!(!e.late(MaxLatency::Unbounded, 1000 * MS, 0));
+    }
+
+    #[test]
+    fn a_bound_no_sweep_can_meet_sheds_only_the_stale_sweeps() {
+        // Four times slower: a fresh sweep comes 32 ms late, over the 20 ms
+        // bound. It is stacked; one that begins a period behind is shed.
+        let e = measured(10, MS, 4 * MS, MS);
+        assert_eq!(e.predict(Duration::ZERO, 0), 32 * MS);
+        assert!(!e.late(MaxLatency::TwoSweeps, Duration::ZERO, 0));
+        assert!(!e.late(MaxLatency::TwoSweeps, 2 * MS, 0));
+        assert!(e.late(MaxLatency::TwoSweeps, 10 * MS, 0));
     }
 
     #[test]

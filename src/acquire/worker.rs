@@ -102,6 +102,8 @@ pub(crate) struct Worker {
     estimate: Estimate,
     /// The last sweep shed: its frames are dropped.
     shed: Option<u64>,
+    /// The stacker has been finished at least once.
+    finished: bool,
 }
 
 /// Marks the worker gone when its thread ends, however it ends, so that a
@@ -132,6 +134,7 @@ impl Worker {
             shedding: config.back_pressure != BackPressure::Block,
             estimate: Estimate::new(config.stack.planes),
             shed: None,
+            finished: false,
         }
     }
 
@@ -311,13 +314,17 @@ impl Worker {
     /// Finishes the stacker into a reused result when there is one.
     fn finish_stacker(&mut self) -> Option<StackResult> {
         let start = self.clock.now();
+        // The first finish allocates the result: not a cost to expect.
+        let first = std::mem::replace(&mut self.finished, true);
         let outcome = match self.take_spare() {
             Some(mut out) => self.stacker.finish_into(&mut out).map(|()| out),
             None => self.stacker.finish(),
         };
         self.done(Work::Finish);
-        let cost = self.clock.now().saturating_duration_since(start);
-        self.estimate.finish_cost(cost);
+        if !first {
+            let cost = self.clock.now().saturating_duration_since(start);
+            self.estimate.finish_cost(cost);
+        }
         match outcome {
             Ok(out) => Some(out),
             Err(e) => {
