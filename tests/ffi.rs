@@ -322,12 +322,15 @@ fn an_align_table_warps_every_frame_before_stacking() {
         let aif = std::slice::from_raw_parts(r.aif.cast::<u16>(), w * h);
         for y in 0..h {
             for x in 0..w {
-                // The last column repeats the frame's border.
-                assert_eq!(
-                    aif[y * w + x],
-                    value(6, (x + 1).min(w - 1), y),
-                    "({x}, {y})"
-                );
+                // The last column no plane covers: it takes no part in any
+                // plane's selection, the tie goes to the first plane pushed,
+                // whose warp repeats the frame's border there.
+                let want = if x + 1 < w {
+                    value(6, x + 1, y)
+                } else {
+                    value(0, w - 1, y)
+                };
+                assert_eq!(aif[y * w + x], want, "({x}, {y})");
             }
         }
         af_pipeline_destroy(p);
