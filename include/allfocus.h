@@ -453,7 +453,8 @@ int32_t af_pipeline_stats(struct AfPipeline *pipeline, struct AfStats *out);
  `af_pipeline_shed_sweeps`). `AF_MAX_LATENCY_NONE` (0): no bound;
  `AF_MAX_LATENCY_TWO_SWEEPS`: two sweep periods, measured from the push
  times (the default of every pipeline). No bound applies under `AF_BLOCK`.
- Takes effect from the next frame the worker takes.
+ Takes effect from the next frame the worker takes; waits for a push in
+ progress on another thread.
 
  # Safety
  `pipeline` must be null or a live handle.

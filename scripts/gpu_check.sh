@@ -32,8 +32,9 @@ prepare() {
   local args=() t
   for t in $TESTS; do args+=(--test "$t"); done
   local exes
+  # The test targets' executables (not the binary they build too).
   exes=$(cargo test --release --no-run --message-format=json "${args[@]}" |
-    grep -o '"executable":"[^"]*"' | sed 's/"executable":"\(.*\)"/\1/')
+    grep '"kind":\["test"\]' | grep -o '"executable":"[^"]*"' | sed 's/"executable":"\(.*\)"/\1/')
   [ -n "$exes" ] || die "cargo test --no-run listed no test binary"
   local target
   target=$(cargo metadata --format-version 1 --no-deps |
@@ -46,7 +47,7 @@ prepare() {
   done
   cp "$target/release/allfocus" "$dir/allfocus"
   local loader
-  loader=$(ldconfig -p | awk '/libvulkan\.so\.1 .*x86-64/ {print $NF; exit}')
+  loader=$(ldconfig -p | awk '/libvulkan\.so\.1 .*x86-64/ && !found {print $NF; found = 1}')
   [ -n "$loader" ] || die "no libvulkan.so.1 (x86-64) in ldconfig -p"
   cp -L "$loader" "$dir/lib/libvulkan.so.1"
   strip "$dir/allfocus" "$dir"/tests/* 2>/dev/null || echo "gpu_check: strip failed, binaries left as they are" >&2

@@ -1283,3 +1283,56 @@ fn calibrated_table_drives_live_and_wrong_tables_fail() {
     ]);
     one_error(&o, "not a directory");
 }
+
+/// `live --max-latency-ms`: the bound in the report (two sweep periods by
+/// default, none for 0 or under `--policy block`), `shed_sweeps` top-level
+/// and inside `stats.sweeps_dropped`, bad values one error.
+#[test]
+fn live_reports_its_latency_bound_and_shed_sweeps() {
+    let live = |extra: &[&str]| {
+        let mut args = vec![
+            "live",
+            "--sim",
+            "--size",
+            "64",
+            "--frame",
+            "1",
+            "--seconds",
+            "0.3",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        allfocus(&args)
+    };
+    for (extra, bound) in [
+        (&[][..], Some(60.0)),
+        (&["--max-latency-ms", "25"][..], Some(25.0)),
+        (&["--max-latency-ms", "0"][..], None),
+        (&["--max-latency-ms", "25", "--policy", "block"][..], None),
+    ] {
+        let o = live(extra);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+        let got = r["max_latency_ms"].as_f64();
+        assert_eq!(got.is_some(), bound.is_some(), "{extra:?}: {r}");
+        if let (Some(got), Some(want)) = (got, bound) {
+            assert!((got - want).abs() < 1e-3, "{extra:?}: {r}");
+        }
+        let shed = r["shed_sweeps"].as_u64().unwrap();
+        assert!(
+            shed <= r["stats"]["sweeps_dropped"].as_u64().unwrap(),
+            "{r}"
+        );
+        assert_eq!(r["stats"]["shed_sweeps"].as_u64(), Some(shed));
+        if bound.is_none() {
+            assert_eq!(shed, 0, "{extra:?}: {r}");
+        }
+    }
+    let o = live(&["--max-latency-ms", "nan"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--max-latency-ms") && err.contains("max latency"),
+        "{err}"
+    );
+}
