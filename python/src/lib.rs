@@ -455,21 +455,8 @@ fn load(
 }
 
 /// The frame files and truth of a folder `allfocus simulate` wrote, as the
-/// command reads it (src/cli/stack.rs `simulated_stack`).
-pub(crate) fn simulated_stack(
-    inputs: &[PathBuf],
-) -> allfocus::Result<Option<(Vec<PathBuf>, allfocus::sim::Truth)>> {
-    let [dir] = inputs else { return Ok(None) };
-    if !dir.is_dir() || !dir.join("truth.json").is_file() {
-        return Ok(None);
-    }
-    let truth = allfocus::sim::Truth::load_json(dir)?;
-    let n = truth.plane_z_um.len();
-    let frames = (0..n)
-        .map(|i| dir.join(allfocus::sim::frame_file_name(i, n)))
-        .collect();
-    Ok(Some((frames, truth)))
-}
+/// command reads it.
+pub(crate) use allfocus::sim::simulated_stack;
 
 /// A streaming stacker: push frames as they arrive, finish the sweep,
 /// start the next.

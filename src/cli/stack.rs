@@ -253,22 +253,7 @@ pub fn run(args: StackArgs) -> Result<()> {
     Ok(())
 }
 
-/// When `inputs` is one folder written by `allfocus simulate` (it holds a
-/// `truth.json`), its frame files and the ground truth of `truth.json` (not
-/// the truth images: they are not frames, and reading them would only slow
-/// the stacking down).
-pub fn simulated_stack(inputs: &[PathBuf]) -> Result<Option<(Vec<PathBuf>, allfocus::sim::Truth)>> {
-    let [dir] = inputs else { return Ok(None) };
-    if !dir.is_dir() || !dir.join("truth.json").is_file() {
-        return Ok(None);
-    }
-    let truth = allfocus::sim::Truth::load_json(dir)?;
-    let n = truth.plane_z_um.len();
-    let frames = (0..n)
-        .map(|i| dir.join(allfocus::sim::frame_file_name(i, n)))
-        .collect();
-    Ok(Some((frames, truth)))
-}
+pub use allfocus::sim::simulated_stack;
 
 pub fn format_name(f: PixelFormat) -> &'static str {
     match f {

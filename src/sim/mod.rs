@@ -670,6 +670,23 @@ pub fn apply_flicker(stack: &mut SimStack, pct: f64, seed: u64) -> Result<()> {
     Ok(())
 }
 
+/// When `inputs` is one folder written by `allfocus simulate` (it holds a
+/// `truth.json`), its frame files and the ground truth of `truth.json` (not
+/// the truth images: they are not frames, and reading them would only slow
+/// the stacking down). Used by the command and the Python package alike.
+pub fn simulated_stack(
+    inputs: &[std::path::PathBuf],
+) -> Result<Option<(Vec<std::path::PathBuf>, Truth)>> {
+    let [dir] = inputs else { return Ok(None) };
+    if !dir.is_dir() || !dir.join("truth.json").is_file() {
+        return Ok(None);
+    }
+    let truth = Truth::load_json(dir)?;
+    let n = truth.plane_z_um.len();
+    let frames = (0..n).map(|i| dir.join(frame_file_name(i, n))).collect();
+    Ok(Some((frames, truth)))
+}
+
 /// The file name of frame `i` of `n`: `frame_000.png`, … (zero-padded to at
 /// least three digits, so natural and plain order agree with file order).
 pub fn frame_file_name(i: usize, n: usize) -> String {
